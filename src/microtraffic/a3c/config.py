@@ -1,0 +1,82 @@
+"""The options of an A3C run, validated before any process starts."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from microtraffic.optim import OPTIMIZERS
+
+UPDATE_MODES = ("n_steps", "episode")
+
+
+@dataclass
+class A3CConfig:
+    """Hyper-parameters and budget of an A3C run.
+
+    ``update="n_steps"`` is Algorithm 4: push every ``n_steps`` steps. ``update="episode"`` is
+    the authors' Delayed A3C: a worker accumulates its gradients segment after segment and pushes
+    them once every lane of its env has ended an episode (for a single lane: once per episode).
+    The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
+    """
+
+    num_workers: int = 2
+    n_steps: int = 5
+    gamma: float = 0.99
+    lr: float = 1e-3
+    optimizer: str = "adam"
+    optimizer_kwargs: dict[str, Any] = field(default_factory=dict)
+    max_grad_norm: float | None = 0.5
+    entropy_coeff: float = 0.01
+    critic_coeff: float = 0.5
+    loss_critic_type: str = "l2"
+    update: Literal["n_steps", "episode"] = "n_steps"
+    total_frames: int | None = None
+    max_seconds: float | None = None
+    seed: int = 0
+    lock_updates: bool = True
+    log_interval: float = 2.0
+    checkpoint_interval: float | None = 60.0
+    return_window: int = 20
+
+    def validate(self) -> A3CConfig:
+        """Raise ``ValueError`` naming the first bad option; return ``self``."""
+        def need(ok: bool, msg: str) -> None:
+            if not ok:
+                raise ValueError(msg)
+
+        need(isinstance(self.num_workers, int) and self.num_workers > 0,
+             f"num_workers={self.num_workers!r}; expected a positive integer")
+        need(isinstance(self.n_steps, int) and self.n_steps > 0,
+             f"n_steps={self.n_steps!r}; expected a positive integer")
+        need(0.0 <= self.gamma <= 1.0, f"gamma={self.gamma!r}; expected a value in [0, 1]")
+        need(self.lr > 0, f"lr={self.lr!r}; expected a positive learning rate")
+        need(self.optimizer in OPTIMIZERS,
+             f"unknown optimiser {self.optimizer!r}; expected one of {sorted(OPTIMIZERS)}")
+        need(self.max_grad_norm is None or self.max_grad_norm > 0,
+             f"max_grad_norm={self.max_grad_norm!r}; expected a positive number or None")
+        need(self.entropy_coeff >= 0, f"entropy_coeff={self.entropy_coeff!r}; expected >= 0")
+        need(self.critic_coeff >= 0, f"critic_coeff={self.critic_coeff!r}; expected >= 0")
+        need(self.update in UPDATE_MODES,
+             f"update={self.update!r}; expected one of {list(UPDATE_MODES)}")
+        need(self.total_frames is not None or self.max_seconds is not None,
+             "no budget: set total_frames and/or max_seconds")
+        need(self.total_frames is None or self.total_frames > 0,
+             f"total_frames={self.total_frames!r}; expected a positive integer or None")
+        need(self.max_seconds is None or self.max_seconds > 0,
+             f"max_seconds={self.max_seconds!r}; expected a positive number or None")
+        need(self.return_window > 0, f"return_window={self.return_window!r}; expected > 0")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form, safe for ``torch.load(weights_only=True)``."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> A3CConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown A3C option(s) {unknown}; expected some of {sorted(names)}")
+        return cls(**data)

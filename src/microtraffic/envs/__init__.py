@@ -1,0 +1,41 @@
+"""TorchRL environments, resolved by name through the ``microtraffic.envs`` plugin group."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torchrl.envs import EnvBase
+
+from microtraffic import plugins
+
+
+def make(name: str, **kwargs: Any) -> EnvBase:
+    """Build the environment registered as ``name``, passing ``kwargs`` to its factory.
+
+    >>> env = make("gym", id="CartPole-v1", num_envs=4)  # doctest: +SKIP
+    """
+    factory = plugins.load(plugins.ENVS, name)
+    env = factory(**kwargs)
+    if not isinstance(env, EnvBase):
+        raise TypeError(
+            f"env plugin {name!r} returned {type(env).__name__}, expected a torchrl EnvBase"
+        )
+    return env
+
+
+def available() -> list[str]:
+    """Names of the installed environment plugins."""
+    return plugins.names(plugins.ENVS)
+
+
+__all__ = ["make", "available"]
+
+
+def make_pettingzoo(name: str, **kwargs: Any) -> Any:
+    """A PettingZoo ``ParallelEnv`` face of a microtraffic scenario (e.g. ``"roundabout"``)."""
+    from microtraffic.envs.pettingzoo_face import make_pettingzoo as _make
+
+    return _make(name, **kwargs)
+
+
+__all__ += ["make_pettingzoo"]

@@ -1,0 +1,154 @@
+"""The A3C loss of Algorithm 4 (thesis, ch. 2.6), as a TorchRL ``LossModule``.
+
+Read it against Algorithm 4 of the reference:
+
+* line 18   ``R = 0 if s_t is terminal else V(s_t)``     -> the TD(1) estimator bootstraps the last
+  step of the segment from ``V(s_{t})`` and cuts the recursion at a termination; a truncation
+  bootstraps from ``V(s_next)`` (``done`` but not ``terminated``);
+* line 20   ``R = r_i + gamma * R``, backwards over the segment  -> ``value_target``;
+* line 21   ``dtheta_pi += grad log pi(a_i|s_i) (R - V(s_i))``    -> ``loss_objective`` (negated,
+  since optimisers descend) with the advantage ``R - V(s_i)`` held constant;
+* line 22   ``dtheta_v += grad (R - V(s_i))^2``  -> ``loss_critic`` (squared error,
+  ``loss_critic_type="l2"``, times ``critic_coeff``);
+* lines 24-25 (pushing into the global nets) live in :mod:`microtraffic.a3c`, not here.
+
+With ``reduction="sum"``, ``critic_coeff=1`` and ``entropy_coeff=0`` the two losses equal the
+sums of lines 21-22 exactly; ``reduction="mean"`` divides by the number of valid entries.
+
+What :class:`torchrl.objectives.A2CLoss` lacks and this class adds: TD(1) and a squared-error
+critic as defaults, a per-agent validity mask (an empty vehicle slot contributes nothing, not
+even to the denominator of the mean), and team-level ``done``/``terminated`` flags broadcast to
+the agent dimension of a group (VMAS and similar envs emit one flag per environment).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import A2CLoss
+from torchrl.objectives.utils import ValueEstimators
+
+__all__ = ["A3CLoss"]
+
+_REDUCTIONS = ("mean", "sum", "none")
+_CRITIC_LOSSES = ("l1", "l2", "smooth_l1")
+# loss key -> entry name inside a group
+_GROUP_KEYS = {
+    "action": "action", "reward": "reward", "done": "done", "terminated": "terminated",
+    "value": "state_value", "advantage": "advantage", "value_target": "value_target",
+    "sample_log_prob": "action_log_prob",
+}
+
+
+class A3CLoss(A2CLoss):
+    """Advantage actor-critic loss over one n-step segment, as Algorithm 4 accumulates it.
+
+    Args:
+        actor_network: a probabilistic actor (e.g. ``ProbabilisticActor``) writing a distribution
+            over the action.
+        critic_network: a state-value module writing ``state_value``.
+        entropy_coeff: weight of the entropy bonus (the A3C paper uses 0.01). ``0`` disables it.
+        critic_coeff: weight of the critic loss. Algorithm 4 weighs both losses equally: ``1``.
+        loss_critic_type: ``"l2"`` (squared error, Algorithm 4 line 22), ``"l1"`` or
+            ``"smooth_l1"``.
+        reduction: ``"mean"`` over valid entries, ``"sum"`` (Algorithm 4's accumulation), or
+            ``"none"``.
+        gamma: discount of the default TD(1) estimator.
+        group: an agent group of a multi-agent env (e.g. ``"car"``): every key (action, reward,
+            done, terminated, value, advantage, ...) is looked up under it, and ``mask_key``
+            defaults to ``(group, "mask")``.
+        mask_key: key of a boolean validity mask, e.g. ``("car", "mask")``; masked entries
+            contribute nothing. ``None`` uses TorchRL's automatic masks only.
+        **kwargs: forwarded to :class:`~torchrl.objectives.A2CLoss` (``separate_losses``,
+            ``functional``, ``clip_value``, ...).
+
+    For a multi-agent group, ``A3CLoss(actor, critic, group="car")`` is shorthand for::
+
+        loss = A3CLoss(actor, critic, mask_key=("car", "mask"))
+        loss.set_keys(reward=("car", "reward"), done=("car", "done"),
+                      terminated=("car", "terminated"), value=("car", "state_value"),
+                      advantage=("car", "advantage"), value_target=("car", "value_target"),
+                      action=("car", "action"), sample_log_prob=("car", "action_log_prob"))
+    """
+
+    default_value_estimator = ValueEstimators.TD1
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        critic_network: TensorDictModule,
+        *,
+        entropy_coeff: float = 0.01,
+        critic_coeff: float = 1.0,
+        loss_critic_type: str = "l2",
+        reduction: str = "mean",
+        gamma: float = 0.99,
+        group: str | None = None,
+        mask_key: NestedKey | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if reduction not in _REDUCTIONS:
+            raise ValueError(f"reduction={reduction!r}; expected one of {_REDUCTIONS}")
+        if loss_critic_type not in _CRITIC_LOSSES:
+            raise ValueError(
+                f"loss_critic_type={loss_critic_type!r}; expected one of {_CRITIC_LOSSES}"
+            )
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
+        if entropy_coeff < 0:
+            raise ValueError(f"entropy_coeff={entropy_coeff!r}; expected >= 0")
+        kwargs.setdefault("functional", False)
+        super().__init__(
+            actor_network,
+            critic_network,
+            entropy_bonus=entropy_coeff > 0,
+            entropy_coeff=entropy_coeff,
+            critic_coeff=critic_coeff,
+            loss_critic_type=loss_critic_type,
+            reduction=reduction,
+            **kwargs,
+        )
+        self.gamma = gamma
+        if group is not None:
+            self.set_keys(**{key: (group, entry) for key, entry in _GROUP_KEYS.items()})
+            if mask_key is None:
+                mask_key = (group, "mask")
+        if mask_key is not None:
+            self.loss_mask_key = mask_key
+        self.make_value_estimator(ValueEstimators.TD1, gamma=gamma)
+
+    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
+        if value_type in (None, ValueEstimators.TD1):
+            hyperparams.setdefault("gamma", getattr(self, "gamma", 0.99))
+        return super().make_value_estimator(value_type, **hyperparams)
+
+    def _broadcast_done(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Copy team-level done flags to a group's per-agent keys when only the former exist."""
+        reward = tensordict.get(("next", self.tensor_keys.reward), None)
+        for name in ("done", "terminated"):
+            key = getattr(self.tensor_keys, name)
+            if not isinstance(key, tuple) or len(key) < 2:
+                continue  # not a group key: nothing to broadcast
+            if ("next", *key) in tensordict.keys(True):
+                continue
+            team = tensordict.get(("next", key[-1]), None)
+            if team is None or reward is None:
+                continue
+            while team.ndim < reward.ndim:
+                team = team.unsqueeze(-2)
+            tensordict.set(("next", *key), team.expand(reward.shape).clone())
+        return tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # type: ignore[override]
+        """Compute ``loss_objective``, ``loss_critic``, ``loss_entropy`` and ``entropy``."""
+        tensordict = self._broadcast_done(tensordict.copy())
+        return super().forward(tensordict)
+
+    @staticmethod
+    def total(losses: TensorDictBase) -> torch.Tensor:
+        """Sum of the ``loss_*`` entries: the scalar to backpropagate."""
+        return sum(v for k, v in losses.items() if k.startswith("loss_"))

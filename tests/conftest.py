@@ -1,0 +1,28 @@
+"""Shared fixtures: the third-party test plugin, installed for real for the session."""
+
+from __future__ import annotations
+
+import importlib
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+FIXTURES = Path(__file__).parent / "fixtures"
+
+
+def pip(*args: str) -> None:
+    subprocess.run([sys.executable, "-m", "pip", "--disable-pip-version-check", "-q", *args],
+                   check=True)
+
+
+@pytest.fixture(scope="session")
+def test_plugin() -> str:
+    """Install ``mt-test-plugin`` (its own pyproject.toml) and remove it afterwards."""
+    pip("install", "--no-deps", "--no-build-isolation", "--no-index",
+        str(FIXTURES / "mt_test_plugin"))
+    importlib.invalidate_caches()
+    yield "mt-test-plugin"
+    pip("uninstall", "-y", "mt-test-plugin")
+    importlib.invalidate_caches()

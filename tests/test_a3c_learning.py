@@ -1,0 +1,29 @@
+"""Learning: A3C solves CartPole-v1 (mean return >= 475 over 20 episodes) on a CI budget."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+
+from microtraffic.a3c import A3C, A3CConfig
+from microtraffic.envs import make
+from microtraffic.eval import evaluate_returns
+from microtraffic.nets import mlp_actor_critic
+
+# 150k frames take about 30-40 s with 2 workers on 2 cores. Seeds 0-7 at 120k-150k frames all
+# evaluated at 500 when this budget was chosen; the threshold is the usual "solved" bar.
+FRAMES = 150_000
+
+
+@pytest.mark.slow
+def test_a3c_solves_cartpole():
+    env_factory = functools.partial(make, "gym", id="CartPole-v1", num_envs=8)
+    config = A3CConfig(num_workers=2, n_steps=5, lr=1e-3, total_frames=FRAMES, seed=0)
+    trainer = A3C(env_factory, mlp_actor_critic, config, progress=False)
+    result = trainer.train()
+    assert result.frames >= FRAMES
+    stats = evaluate_returns(make("gym", id="CartPole-v1", num_envs=4, seed=123),
+                             trainer.global_nets[""].actor, episodes=20)
+    assert stats.n == 20
+    assert stats.mean >= 475, str(stats)

@@ -1,0 +1,187 @@
+"""A3CLoss against hand-computed n-step returns (Algorithm 4, lines 18-23)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.distributions import Categorical
+from torchrl.modules import ProbabilisticActor, ValueOperator
+
+from microtraffic.objectives import A3CLoss
+
+GAMMA = 0.9
+N_ACT = 3
+
+
+def _nets(group: str | None = None):
+    obs = "observation" if group is None else (group, "observation")
+    logits = "logits" if group is None else (group, "logits")
+    action = "action" if group is None else (group, "action")
+    value = "state_value" if group is None else (group, "state_value")
+    torch.manual_seed(0)
+    actor = ProbabilisticActor(
+        TensorDictModule(nn.Linear(2, N_ACT), in_keys=[obs], out_keys=[logits]),
+        in_keys={"logits": logits},
+        out_keys=[action],
+        distribution_class=Categorical,
+        return_log_prob=False,
+    )
+    critic = ValueOperator(nn.Linear(2, 1), in_keys=[obs], out_keys=[value])
+    return actor, critic
+
+
+def _segment(n_agents: int | None = None):
+    """One lane, 5 steps; a termination at step 1, a truncation at step 3."""
+    torch.manual_seed(1)
+    T = 5
+    agent = () if n_agents is None else (n_agents,)
+    obs = torch.randn(1, T, *agent, 2)
+    next_obs = torch.cat([obs[:, 1:], torch.randn(1, 1, *agent, 2)], 1)
+    reward = torch.randn(1, T, *agent, 1)
+    terminated = torch.zeros(1, T, *agent, 1, dtype=torch.bool)
+    truncated = torch.zeros_like(terminated)
+    terminated[:, 1] = True
+    truncated[:, 3] = True
+    action = torch.randint(N_ACT, (1, T, *agent))
+    return obs, next_obs, reward, terminated, truncated, action
+
+
+def _returns(reward, terminated, truncated, v_next):
+    """Algorithm 4 line 18-20, written out step by step for one lane (and each agent)."""
+    T = reward.shape[1]
+    R = torch.zeros_like(reward)
+    running = v_next[:, T - 1]  # line 18: bootstrap the segment's end from V(s_t)
+    for i in reversed(range(T)):
+        if terminated[:, i].all():
+            running = torch.zeros_like(running)  # line 18: 0 if terminal
+        elif truncated[:, i].all():
+            running = v_next[:, i]  # a truncation bootstraps from V(s_next)
+        running = reward[:, i] + GAMMA * running  # line 20
+        R[:, i] = running
+    return R
+
+
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_single_agent_matches_algorithm_4(reduction, masked):
+    actor, critic = _nets()
+    obs, next_obs, reward, terminated, truncated, action = _segment()
+    done = terminated | truncated
+    td = TensorDict(
+        {
+            "observation": obs,
+            "action": action,
+            "next": {
+                "observation": next_obs,
+                "reward": reward,
+                "done": done,
+                "terminated": terminated,
+            },
+        },
+        batch_size=[1, 5],
+    )
+    mask = torch.tensor([[True, True, False, True, True]])
+    if masked:
+        td["valid"] = mask
+    loss = A3CLoss(
+        actor, critic, entropy_coeff=0.0, reduction=reduction, gamma=GAMMA,
+        mask_key="valid" if masked else None,
+    )
+    out = loss(td)
+
+    with torch.no_grad():
+        v = critic.module(obs)
+        v_next = critic.module(next_obs)
+    R = _returns(reward, terminated, truncated, v_next)
+    logp = torch.distributions.Categorical(logits=actor.module[0].module(obs)).log_prob(action)
+    adv = (R - v).squeeze(-1)
+    pg = -(logp * adv)  # line 21, negated for descent
+    vl = (R - critic.module(obs)).pow(2).squeeze(-1)  # line 22
+    w = mask.float() if masked else torch.ones_like(pg)
+    if reduction == "sum":
+        exp_pg, exp_vl = (pg * w).sum(), (vl * w).sum()
+    else:
+        exp_pg, exp_vl = (pg * w).sum() / w.sum(), (vl * w).sum() / w.sum()
+    torch.testing.assert_close(out["loss_objective"], exp_pg)
+    torch.testing.assert_close(out["loss_critic"], exp_vl)
+    assert set(out.keys()) == {"loss_objective", "loss_critic"}
+
+
+def test_entropy_outputs_and_gradients_reach_both_nets():
+    actor, critic = _nets()
+    obs, next_obs, reward, terminated, truncated, action = _segment()
+    td = TensorDict(
+        {"observation": obs, "action": action,
+         "next": {"observation": next_obs, "reward": reward,
+                  "done": terminated | truncated, "terminated": terminated}},
+        batch_size=[1, 5],
+    )
+    loss = A3CLoss(actor, critic, entropy_coeff=0.01)
+    out = loss(td)
+    assert {"loss_objective", "loss_critic", "loss_entropy", "entropy"} <= set(out.keys())
+    assert out["entropy"] > 0
+    A3CLoss.total(out).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in critic.parameters())
+
+
+@pytest.mark.parametrize("reduction", ["sum", "mean"])
+def test_group_with_team_done_and_agent_mask(reduction):
+    """A group key, team-level done flags broadcast to 3 agents, one empty slot masked out."""
+    g, n = "car", 3
+    actor, critic = _nets(g)
+    obs, next_obs, reward, terminated, truncated, action = _segment(n)
+    # team-level flags: one per lane and step, as VMAS emits them
+    team_term = terminated[..., 0, :]
+    team_trunc = truncated[..., 0, :]
+    mask = torch.ones(1, 5, n, dtype=torch.bool)
+    mask[:, :, 2] = False  # slot 2 holds no vehicle
+    obs[:, :, 2] = 1e4  # garbage in an empty slot must not leak into the loss
+    next_obs[:, :, 2] = -1e4
+    reward[:, :, 2] = 1e4
+    td = TensorDict(
+        {
+            g: {"observation": obs, "action": action, "mask": mask},
+            "next": {
+                g: {"observation": next_obs, "reward": reward},
+                "done": team_term | team_trunc,
+                "terminated": team_term,
+            },
+        },
+        batch_size=[1, 5],
+    )
+    loss = A3CLoss(actor, critic, entropy_coeff=0.0, reduction=reduction, gamma=GAMMA, group=g)
+    out = loss(td)
+    assert torch.isfinite(out["loss_objective"]) and torch.isfinite(out["loss_critic"])
+
+    keep = slice(0, 2)
+    with torch.no_grad():
+        v = critic.module(obs[:, :, keep])
+        v_next = critic.module(next_obs[:, :, keep])
+    R = _returns(reward[:, :, keep], terminated[:, :, keep], truncated[:, :, keep], v_next)
+    logits = actor.module[0].module(obs[:, :, keep])
+    logp = torch.distributions.Categorical(logits=logits).log_prob(action[:, :, keep])
+    pg = -(logp * (R - v).squeeze(-1))
+    vl = (R - critic.module(obs[:, :, keep])).pow(2).squeeze(-1)
+    div = 1 if reduction == "sum" else pg.numel()
+    torch.testing.assert_close(out["loss_objective"], pg.sum() / div)
+    torch.testing.assert_close(out["loss_critic"], vl.sum() / div)
+    A3CLoss.total(out).backward()
+    grads = [p.grad.clone() for p in critic.parameters()]
+    critic.zero_grad()
+    vl.sum().div(div).backward()  # the gradient of the valid entries alone
+    for got, want in zip(grads, critic.parameters()):
+        torch.testing.assert_close(got, want.grad)
+
+
+def test_bad_arguments_are_named():
+    actor, critic = _nets()
+    with pytest.raises(ValueError, match="reduction='avg'"):
+        A3CLoss(actor, critic, reduction="avg")
+    with pytest.raises(ValueError, match="loss_critic_type='huber'"):
+        A3CLoss(actor, critic, loss_critic_type="huber")
+    with pytest.raises(ValueError, match="gamma=1.5"):
+        A3CLoss(actor, critic, gamma=1.5)

@@ -1,0 +1,167 @@
+"""The asynchronous machinery: gradient push, concurrency, crashes, checkpoints, bad input."""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+import time
+
+import pytest
+import torch
+from a3c_helpers import cartpole, dying_cartpole, raising_cartpole, shared_trunk_nets
+from torchrl.envs import RewardSum, TransformedEnv
+
+from microtraffic.a3c import (
+    A3C,
+    A3CConfig,
+    ActorCritic,
+    WeightCopier,
+    WorkerError,
+    load_checkpoint,
+    push_gradients,
+)
+from microtraffic.nets import mlp_actor_critic
+from microtraffic.objectives import A3CLoss
+
+
+def _batch(env, actor, steps=6):
+    with torch.no_grad():
+        return env.rollout(steps, actor, break_when_any_done=False)
+
+
+def test_shared_trunk_receives_policy_and_value_gradients():
+    env = cartpole()
+    local = ActorCritic(*shared_trunk_nets(env))
+    global_ = ActorCritic(*shared_trunk_nets(env))
+    WeightCopier(global_, local)()
+    trunk_l = local.actor.module[0].module[0].module[0].weight
+    trunk_g = global_.actor.module[0].module[0].module[0].weight
+    assert local.critic.module[0] is local.actor.module[0].module[0]  # truly shared
+    batch = _batch(env, local.actor)
+    loss = A3CLoss(local.actor, local.critic, entropy_coeff=0.0)
+    out = loss(batch)
+    g_pi = torch.autograd.grad(out["loss_objective"], trunk_l, retain_graph=True)[0]
+    g_v = torch.autograd.grad(out["loss_critic"], trunk_l, retain_graph=True)[0]
+    assert g_pi.abs().sum() > 0 and g_v.abs().sum() > 0
+    A3CLoss.total(out).backward()
+    push_gradients(local, global_)
+    torch.testing.assert_close(trunk_g.grad, g_pi + g_v)
+    before = trunk_g.detach().clone()
+    torch.optim.SGD(global_.parameters(), lr=0.1).step()
+    torch.testing.assert_close(trunk_g.detach(), before - 0.1 * (g_pi + g_v))
+
+
+def test_weight_copy_is_in_place_and_invisible_to_autograd():
+    env = cartpole()
+    local, global_ = ActorCritic(*mlp_actor_critic(env)), ActorCritic(*mlp_actor_critic(env))
+    ptrs = [p.data_ptr() for p in local.parameters()]
+    WeightCopier(global_, local)()
+    for lp, gp in zip(local.parameters(), global_.parameters()):
+        torch.testing.assert_close(lp, gp)
+        assert lp.grad is None and lp.requires_grad
+    assert ptrs == [p.data_ptr() for p in local.parameters()]
+
+
+def _config(**kw):
+    base = dict(num_workers=2, n_steps=5, total_frames=4_000, log_interval=0.2, seed=3)
+    base.update(kw)
+    return A3CConfig(**base)
+
+
+def test_two_workers_update_the_same_global_nets_concurrently():
+    trainer = A3C(cartpole, mlp_actor_critic, _config(), progress=False)
+    before = [p.detach().clone() for p in trainer.global_nets[""].parameters()]
+    result = trainer.train()
+    assert result.frames >= 4_000
+    assert all(n > 0 for n in result.worker_updates.values()), result.worker_updates
+    assert sum(result.worker_updates.values()) == result.updates
+    opt = trainer.optimizers[""]
+    steps = {int(opt.state[p]["step"]) for p in trainer.global_nets[""].parameters()}
+    assert steps == {result.updates}  # the shared step count holds both workers' steps
+    (a0, b0), (a1, b1) = result.worker_spans[0], result.worker_spans[1]
+    assert a0 < b1 and a1 < b0  # their update periods overlap: they ran concurrently
+    after = list(trainer.global_nets[""].parameters())
+    assert all(not torch.equal(b, a) for b, a in zip(before, after))
+    assert not multiprocessing.active_children()
+
+
+def test_delayed_a3c_pushes_once_per_episode():
+    trainer = A3C(functools.partial(cartpole, 1), mlp_actor_critic,
+                  _config(update="episode", num_workers=1, total_frames=1_500), progress=False)
+    result = trainer.train()
+    segments = result.frames // 5
+    assert 0 < result.updates < segments / 3  # CartPole episodes last >= 8 steps
+    assert result.updates <= result.episodes
+
+
+@pytest.mark.parametrize("factory,pattern", [
+    (dying_cartpole, r"died with exit code -9"),
+    (raising_cartpole, r"(?s)worker \d raised:.*RuntimeError: simulated failure inside the env"),
+])
+def test_a_failing_worker_surfaces_quickly_without_orphans(factory, pattern):
+    trainer = A3C(factory, mlp_actor_critic, _config(total_frames=10**9), progress=False)
+    start = time.monotonic()
+    with pytest.raises(WorkerError, match=pattern):
+        trainer.train()
+    assert time.monotonic() - start < 30
+    assert not multiprocessing.active_children()
+
+
+def test_checkpoint_resume_continues_counters(tmp_path):
+    first = A3C(cartpole, mlp_actor_critic, _config(total_frames=2_000), output_dir=tmp_path,
+                meta={"note": "resume"}, progress=False)
+    r1 = first.train()
+    ckpt = tmp_path / "checkpoint.pt"
+    data = torch.load(ckpt, weights_only=True)  # plain data only
+    assert data["counters"]["frames"] == r1.frames and data["meta"] == {"note": "resume"}
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    assert (tmp_path / "logs").is_dir()
+
+    second = A3C(cartpole, mlp_actor_critic, _config(total_frames=r1.frames + 2_000),
+                 output_dir=tmp_path, progress=False)
+    second.load(ckpt)
+    for p, q in zip(first.global_nets[""].parameters(), second.global_nets[""].parameters()):
+        torch.testing.assert_close(p, q)
+    r2 = second.train()
+    assert r2.frames >= r1.frames + 2_000
+    assert r2.updates > r1.updates
+    p0 = next(second.global_nets[""].parameters())
+    assert int(second.optimizers[""].state[p0]["step"]) == r2.updates
+    assert load_checkpoint(ckpt)["counters"]["updates"] == r2.updates
+
+
+def test_checkpoint_with_pickled_objects_is_refused(tmp_path):
+    bad = tmp_path / "bad.pt"
+    torch.save({"format": "microtraffic.a3c/1", "obj": TransformedEnv}, bad)
+    with pytest.raises(ValueError, match="not a loadable microtraffic checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+@pytest.mark.parametrize("kw,pattern", [
+    ({"n_steps": 0}, "n_steps=0"),
+    ({"num_workers": 0}, "num_workers=0"),
+    ({"optimizer": "sgd"}, "unknown optimiser 'sgd'"),
+    ({"update": "sometimes"}, "update='sometimes'"),
+    ({"total_frames": None, "max_seconds": None}, "no budget"),
+])
+def test_bad_config_fails_before_any_process(kw, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        A3C(cartpole, mlp_actor_critic, _config(**kw), progress=False)
+    assert not multiprocessing.active_children()
+
+
+def test_unpicklable_factory_fails_before_any_process():
+    with pytest.raises(ValueError, match="env_factory .* cannot be pickled"):
+        A3C(lambda: cartpole(), mlp_actor_critic, _config(), progress=False)
+    assert not multiprocessing.active_children()
+
+
+def test_reward_sum_reports_episode_returns():
+    env = TransformedEnv(cartpole(), RewardSum())
+    batch = _batch(env, mlp_actor_critic(env)[0], steps=80)
+    done = batch["next", "done"]
+    assert done.any()
+    returns = batch["next", "episode_reward"][done]
+    assert (returns >= 8).all()  # a CartPole episode lasts at least 8 steps

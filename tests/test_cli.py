@@ -1,0 +1,36 @@
+"""The command line: train, then evaluate the checkpoint it wrote."""
+
+from __future__ import annotations
+
+import re
+
+import torch
+
+from microtraffic.cli import main
+
+
+def test_train_then_evaluate(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["train", "gym", "id=CartPole-v1", "num_envs=4", "--workers", "2",
+                 "--frames", "3000", "--hidden", "16,16", "--out", str(out), "--no-progress"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert re.search(r"done: \d+ frames", text)
+    ckpt = out / "checkpoint.pt"
+    meta = torch.load(ckpt, weights_only=True)["meta"]
+    assert meta["env"] == {"name": "gym", "kwargs": {"id": "CartPole-v1", "num_envs": 4}}
+    assert list((out / "logs").rglob("*.csv"))  # TorchRL's CSV logger wrote scalars
+    assert main(["evaluate", str(ckpt), "--episodes", "4"]) == 0
+    text = capsys.readouterr().out
+    m = re.search(r"return ([\d.]+) \+/- ([\d.]+) over 4 episodes", text)
+    assert m and float(m.group(1)) >= 8  # a CartPole episode lasts at least 8 steps
+
+
+def test_bad_input_is_a_clear_error(tmp_path, capsys):
+    assert main(["train", "gym", "id=CartPole-v1", "--n-steps", "0", "--frames", "10",
+                 "--no-progress", "--out", str(tmp_path)]) == 2
+    assert "n_steps=0" in capsys.readouterr().err
+    assert main(["evaluate", str(tmp_path / "none.pt")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert main(["train", "gym", "id=NoSuchEnv-v0", "--frames", "10", "--no-progress"]) == 2
+    assert "unknown gymnasium id 'NoSuchEnv-v0'" in capsys.readouterr().err
