@@ -165,3 +165,12 @@ def test_reward_sum_reports_episode_returns():
     assert done.any()
     returns = batch["next", "episode_reward"][done]
     assert (returns >= 8).all()  # a CartPole episode lasts at least 8 steps
+
+
+def test_target_return_stops_the_run_early():
+    config = _config(total_frames=10**7, target_return=15.0, return_window=5)
+    result = A3C(cartpole, mlp_actor_critic, config, progress=False).train()
+    assert result.solved_at is not None
+    frames, seconds = result.solved_at
+    assert frames < 10**6 and seconds <= result.seconds
+    assert len(result.returns) == 5 and sum(result.returns) / 5 >= 15.0

@@ -19,6 +19,8 @@ class A3CConfig:
     the authors' Delayed A3C: a worker accumulates its gradients segment after segment and pushes
     them once every lane of its env has ended an episode (for a single lane: once per episode).
     The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
+    ``target_return`` stops the run early once the mean return of the last ``return_window``
+    training episodes reaches it ("solved").
     """
 
     num_workers: int = 2
@@ -39,6 +41,7 @@ class A3CConfig:
     log_interval: float = 2.0
     checkpoint_interval: float | None = 60.0
     return_window: int = 20
+    target_return: float | None = None
 
     def validate(self) -> A3CConfig:
         """Raise ``ValueError`` naming the first bad option; return ``self``."""

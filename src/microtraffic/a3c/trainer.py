@@ -51,6 +51,7 @@ class TrainResult:
     checkpoint: Path | None = None
     worker_updates: dict[int, int] = field(default_factory=dict)
     worker_spans: dict[int, tuple[float, float]] = field(default_factory=dict)
+    solved_at: tuple[int, float] | None = None  # (frames, seconds) when target_return was met
 
     @property
     def recent_return(self) -> float:
@@ -189,6 +190,7 @@ class A3C:
         finished: set[int] = set()
         interrupted = False
         error: str | None = None
+        solved_at: tuple[int, float] | None = None
         try:
             for p in procs:
                 p.start()
@@ -227,6 +229,10 @@ class A3C:
                     shared.stop.set()
                 fps = (self.frames - start_frames) / max(now - start, 1e-9)
                 recent = sum(window) / len(window) if window else math.nan
+                if (solved_at is None and cfg.target_return is not None
+                        and len(window) == window.maxlen and recent >= cfg.target_return):
+                    solved_at = (self.frames, self.elapsed)
+                    shared.stop.set()
                 if bar is not None:
                     bar.n = self.frames
                     bar.set_postfix(fps=f"{fps:,.0f}", ret=f"{recent:.1f}", refresh=False)
@@ -255,7 +261,8 @@ class A3C:
             raise WorkerError(error)
         ckpt = self.save() if self.checkpoint_path is not None else None
         return TrainResult(self.frames, self.updates, self.episodes, self.elapsed,
-                           list(window), interrupted, ckpt, worker_updates, worker_spans)
+                           list(window), interrupted, ckpt, worker_updates, worker_spans,
+                           solved_at)
 
     @staticmethod
     def _drain_error(shared: Shared) -> str | None:
