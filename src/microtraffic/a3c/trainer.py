@@ -47,6 +47,7 @@ class TrainResult:
     episodes: int
     seconds: float
     returns: list[float] = field(default_factory=list)
+    group_returns: dict[str, list[float]] = field(default_factory=dict)
     interrupted: bool = False
     checkpoint: Path | None = None
     worker_updates: dict[int, int] = field(default_factory=dict)
@@ -176,7 +177,8 @@ class A3C:
         )
         logger = self._make_logger()
         bar = self._make_bar()
-        window: deque[float] = deque(maxlen=cfg.return_window)
+        window: deque[float] = deque(maxlen=cfg.return_window)  # every group's episodes
+        windows: dict[str, deque[float]] = {}  # per group
         worker_updates = {r: 0 for r in range(cfg.num_workers)}
         worker_spans: dict[int, tuple[float, float]] = {}
         procs = [
@@ -203,8 +205,10 @@ class A3C:
                     error = f"worker {rank} raised:\n{payload}"
                     break
                 if kind in ("stats", "done"):
-                    window.extend(payload["returns"])
-                    self.episodes += len(payload["returns"])
+                    for key, rets in payload["returns"].items():
+                        window.extend(rets)
+                        windows.setdefault(key, deque(maxlen=cfg.return_window)).extend(rets)
+                        self.episodes += len(rets)
                     worker_updates[rank] += payload["updates"]
                     first, last = payload["span"]
                     if first is not None:
@@ -242,6 +246,10 @@ class A3C:
                     logger.log_scalar("frames_per_second", fps, step=self.frames)
                     if window:
                         logger.log_scalar("episode_return", recent, step=self.frames)
+                    for key, w in windows.items():
+                        if key and w:
+                            logger.log_scalar(f"episode_return/{key}", sum(w) / len(w),
+                                              step=self.frames)
                     logger.log_scalar("updates", self.updates, step=self.frames)
                 if (cfg.checkpoint_interval is not None and self.checkpoint_path is not None
                         and now - last_ckpt >= cfg.checkpoint_interval):
@@ -261,8 +269,8 @@ class A3C:
             raise WorkerError(error)
         ckpt = self.save() if self.checkpoint_path is not None else None
         return TrainResult(self.frames, self.updates, self.episodes, self.elapsed,
-                           list(window), interrupted, ckpt, worker_updates, worker_spans,
-                           solved_at)
+                           list(window), {k: list(w) for k, w in windows.items()}, interrupted,
+                           ckpt, worker_updates, worker_spans, solved_at)
 
     @staticmethod
     def _drain_error(shared: Shared) -> str | None:

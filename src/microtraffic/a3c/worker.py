@@ -17,13 +17,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, RewardSum, TransformedEnv
+from torchrl.envs import EnvBase
 
 from microtraffic.a3c.config import A3CConfig
+from microtraffic.a3c.episodes import EpisodeReturns
 from microtraffic.a3c.sync import ActorCritic, WeightCopier, push_gradients
 from microtraffic.objectives import A3CLoss
 
@@ -92,7 +92,7 @@ class _Stats:
     def __init__(self, interval: float) -> None:
         self.interval = interval
         self.last = time.monotonic()
-        self.returns: list[float] = []
+        self.returns: dict[str, list[float]] = {}
         self.updates = 0
         self.losses: dict[str, float] = {}
         self.first_update: float | None = None  # monotonic clock: comparable across processes
@@ -104,16 +104,8 @@ class _Stats:
     def flush(self) -> dict[str, Any]:
         msg = {"returns": self.returns, "updates": self.updates, "span": (self.first_update,
                self.last_update), **self.losses}
-        self.returns, self.updates, self.last = [], 0, time.monotonic()
+        self.returns, self.updates, self.last = {}, 0, time.monotonic()
         return msg
-
-
-def _episode_returns(batch: TensorDictBase) -> list[float]:
-    done = batch.get(("next", "done"), None)
-    ret = batch.get(("next", "episode_reward"), None)
-    if done is None or ret is None:
-        return []
-    return ret[done.expand_as(ret)].tolist()
 
 
 def run_worker(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
@@ -133,9 +125,6 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
     torch.manual_seed(config.seed + 7919 * (rank + 1))
     env = env_factory()
     env.set_seed(config.seed + 1000 * (rank + 1))
-    single = "reward" in env.reward_keys
-    if single:
-        env = TransformedEnv(env, RewardSum())
     learners: dict[str, _Learner] = {}
     for key, (actor, critic) in as_learner_nets(nets_factory(env)).items():
         local = ActorCritic(actor, critic)
@@ -145,6 +134,7 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
                                  WeightCopier(global_, local))
     for learner in learners.values():
         learner.copy()  # lines 7-8: start from the global weights
+    trackers = {key: EpisodeReturns(lr.loss.tensor_keys.reward) for key, lr in learners.items()}
     actors = [lr.local.actor for lr in learners.values()]
     policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
     lanes = max(1, env.batch_size.numel())
@@ -159,14 +149,15 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
                 out = learner.loss(batch)
                 A3CLoss.total(out).backward()  # lines 19-23: accumulate over the segment
                 stats.losses = {k: v.item() for k, v in out.items()}
-            stats.returns += _episode_returns(batch)
+            for key, tracker in trackers.items():
+                stats.returns.setdefault(key, []).extend(tracker.update(batch))
             with shared.frames.get_lock():
                 shared.frames.value += batch.numel()
                 frames = shared.frames.value
             push = config.update == "n_steps"
             if not push:
-                done = batch["next", "done"].flatten(len(env.batch_size))
-                ended |= done.any(-1)
+                for tracker in trackers.values():  # a lane ends when any of its agents does
+                    ended |= tracker.done(batch).flatten(len(env.batch_size)).any(-1)
                 push = bool(ended.all())
             if push:
                 for learner in learners.values():

@@ -1,0 +1,116 @@
+"""Multi-agent A3C (Algorithm 5): one global net per typology, parameter sharing, masks."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+from marl_helpers import navigation, spread, two_typologies
+from tensordict.nn import TensorDictSequential
+from torchrl.envs.utils import check_env_specs
+
+from microtraffic.a3c import A3C, A3CConfig, ActorCritic, push_gradients
+from microtraffic.envs import make
+from microtraffic.nets import multiagent_mlp_actor_critic
+from microtraffic.objectives import A3CLoss
+
+
+def _rollout(env, nets, steps=12):
+    policy = TensorDictSequential(*[actor for actor, _ in nets.values()])
+    with torch.no_grad():
+        return env.rollout(steps, policy, break_when_any_done=False)
+
+
+def test_each_group_net_gets_gradients_from_its_own_agents_only():
+    env = two_typologies()
+    assert set(env.group_map) == {"agent_0", "agent_1"}
+    torch.manual_seed(0)
+    nets = multiagent_mlp_actor_critic(env)
+    local = {g: ActorCritic(*pair) for g, pair in nets.items()}
+    global_ = {g: ActorCritic(*pair) for g, pair in multiagent_mlp_actor_critic(env).items()}
+    batch = _rollout(env, nets)
+    fired: dict[str, set[str]] = {g: set() for g in local}
+    for g, net in local.items():
+        for p in net.parameters():
+            p.register_hook(lambda grad, g=g: fired[g].add("hit") or grad)
+
+    grads = {}
+    for g, net in local.items():
+        for other in fired.values():
+            other.clear()
+        loss = A3CLoss(net.actor, net.critic, group=g)
+        A3CLoss.total(loss(batch)).backward()
+        assert fired[g] and not any(fired[o] for o in fired if o != g)  # hooks: own group only
+        push_gradients(net, global_[g])
+        grads[g] = [p.grad.clone() for p in global_[g].parameters()]
+        for o in global_:
+            if o != g and g == "agent_0":
+                assert all(p.grad is None for p in global_[o].parameters())
+
+    # changing the other group's experience leaves a group's gradient unchanged
+    changed = batch.clone()
+    changed["next", "agent_1", "reward"] += 10.0
+    changed["agent_1", "observation"] += 1.0
+    for g, net in local.items():
+        net.zero_grad()
+        A3CLoss.total(A3CLoss(net.actor, net.critic, group=g)(changed)).backward()
+        same = all(torch.allclose(p.grad, q) for p, q in zip(net.parameters(), grads[g]))
+        assert same == (g == "agent_0")
+
+
+@pytest.mark.parametrize("share", [True, False])
+def test_parameter_sharing_flag(share):
+    env = make("vmas", scenario="navigation", num_envs=4, n_agents=3)
+    torch.manual_seed(0)
+    shared = multiagent_mlp_actor_critic(env, share_params=True)["agents"][0]
+    torch.manual_seed(0)
+    actor = multiagent_mlp_actor_critic(env, share_params=share)["agents"][0]
+    n_shared = sum(p.numel() for p in shared.parameters())
+    n = sum(p.numel() for p in actor.parameters())
+    assert n == (n_shared if share else 3 * n_shared)  # one set per group, or one per agent
+    td = env.reset()
+    td["agents", "observation"] = td["agents", "observation"][:, :1].expand(4, 3, -1).clone()
+    logits = actor(td)["agents", "logits"]
+    same_output = torch.allclose(logits[:, 0], logits[:, 1])
+    assert same_output == share  # identical observations -> identical policy iff shared
+
+
+def test_two_typologies_train_in_separate_global_nets():
+    config = A3CConfig(num_workers=2, n_steps=5, total_frames=2_000, log_interval=0.2, seed=1)
+    trainer = A3C(functools.partial(two_typologies, 8), multiagent_mlp_actor_critic, config,
+                  progress=False)
+    assert set(trainer.global_nets) == {"agent_0", "agent_1"}
+    before = {g: [p.detach().clone() for p in n.parameters()]
+              for g, n in trainer.global_nets.items()}
+    result = trainer.train()
+    for g, net in trainer.global_nets.items():
+        assert all(not torch.equal(b, p) for b, p in zip(before[g], net.parameters()))
+        p0 = next(net.parameters())
+        assert int(trainer.optimizers[g].state[p0]["step"]) == result.updates  # each group stepped
+    assert trainer.optimizers["agent_0"] is not trainer.optimizers["agent_1"]
+    assert set(result.group_returns) == {"agent_0", "agent_1"}
+
+
+def test_pettingzoo_plugin_with_masks_trains():
+    env = spread()
+    check_env_specs(env)
+    assert ("agent", "mask") in env.full_observation_spec.keys(True)  # agents may leave
+    config = A3CConfig(num_workers=2, n_steps=5, total_frames=600, log_interval=0.2)
+    result = A3C(spread, multiagent_mlp_actor_critic, config, progress=False).train()
+    assert result.updates > 0 and result.episodes > 0
+
+
+# Random policy: about -0.34 per agent and episode. Seeds 0-2 reached 1.33-1.57 with this budget
+# (25-50 s on 2 cores) when it was chosen; 0.5 needs agents that reach their goals.
+THRESHOLD = 0.5
+
+
+@pytest.mark.slow
+def test_multiagent_a3c_learns_vmas_navigation():
+    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, total_frames=200_000, seed=0,
+                       return_window=200)
+    result = A3C(navigation, multiagent_mlp_actor_critic, config, progress=False).train()
+    assert len(result.returns) == 200
+    assert result.recent_return >= THRESHOLD, result.recent_return
+
