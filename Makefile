@@ -6,8 +6,10 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO   ?= runs/demo
+DEMO_SECONDS ?= 240
+PRETRAIN_SECONDS ?= 1200
 
-.PHONY: venv install install-test demo test lint bench clean
+.PHONY: venv install install-test demo pretrained test lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,10 +22,21 @@ install: venv
 install-test: venv
 	$(PIP) install -q -c constraints.txt -e ".[test,bench]"
 
+# The main job: roundabout drivers with driving styles (features mode, 2 workers, a few
+# minutes), then a style sweep against the IDM baseline, written to $(DEMO)/report.
 demo: install
-	$(BIN)/microtraffic train gym id=CartPole-v1 num_envs=8 --workers 2 --frames 150000 \
-		--seed 0 --out $(DEMO)
-	$(BIN)/microtraffic evaluate $(DEMO)/checkpoint.pt --episodes 20
+	$(BIN)/microtraffic train roundabout num_envs=16 "typologies={'car': 8}" --style \
+		--workers 2 --n-steps 10 --seconds $(DEMO_SECONDS) --seed 0 --out $(DEMO)
+	$(BIN)/microtraffic evaluate $(DEMO)/checkpoint.pt --steps 600 --num-envs 16 \
+		--sweep aggressiveness=0,0.25,0.5,0.75,1 --sweep target_speed=4.5,5.5,6.5,7.5,8.5
+
+# The pretrained model shipped as package data (src/microtraffic/pretrained/).
+pretrained: install
+	$(BIN)/microtraffic train roundabout num_envs=16 "typologies={'car': 8}" --style \
+		--workers 2 --n-steps 10 --seconds $(PRETRAIN_SECONDS) --seed 0 --out runs/pretrained
+	$(BIN)/python -c "from microtraffic.a3c.checkpoint import export_policy; \
+		export_policy('runs/pretrained/checkpoint.pt', \
+		'src/microtraffic/pretrained/roundabout_features.pt')"
 
 lint: install-test
 	$(BIN)/ruff check src tests benchmarks

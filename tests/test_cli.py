@@ -18,8 +18,10 @@ def test_train_then_evaluate(tmp_path, capsys):
     assert re.search(r"done: \d+ frames", text)
     ckpt = out / "checkpoint.pt"
     meta = torch.load(ckpt, weights_only=True)["meta"]
-    assert meta["env"] == {"name": "gym", "kwargs": {"id": "CartPole-v1", "num_envs": 4}}
-    assert list((out / "logs").rglob("*.csv"))  # TorchRL's CSV logger wrote scalars
+    assert meta["env"] == {"name": "gym", "kwargs": {"id": "CartPole-v1", "num_envs": 4},
+                           "transforms": []}
+    csvs = {p.stem for p in (out / "logs").rglob("*.csv")}  # TorchRL CSV logger
+    assert {"episode_return", "frames_per_second", "loss_objective", "loss_critic"} <= csvs
     assert main(["evaluate", str(ckpt), "--episodes", "4"]) == 0
     text = capsys.readouterr().out
     m = re.search(r"return ([\d.]+) \+/- ([\d.]+) over 4 episodes", text)

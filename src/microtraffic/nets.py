@@ -12,12 +12,19 @@ from collections.abc import Sequence
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.data import Bounded, Categorical, OneHot
+from torchrl.data import Bounded, Categorical, Composite, OneHot
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import OneHotCategorical
 
-__all__ = ["mlp_actor_critic", "multiagent_mlp_actor_critic", "ACTIVATIONS"]
+__all__ = [
+    "ACTIVATIONS",
+    "agent_groups",
+    "mlp_actor_critic",
+    "multiagent_mlp_actor_critic",
+    "raster_actor_critic",
+    "traffic_actor_critic",
+]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 
@@ -89,6 +96,16 @@ def mlp_actor_critic(
     return actor, critic
 
 
+def agent_groups(env: EnvBase) -> list[str]:
+    """The env's agent groups: TorchRL's ``group_map`` if it has one, else the top-level
+    entries of its action spec that hold an ``action`` (one group per typology)."""
+    group_map = getattr(env, "group_map", None)
+    if group_map:
+        return list(group_map)
+    spec = env.full_action_spec
+    return [k for k in spec.keys() if isinstance(spec[k], Composite) and "action" in spec[k].keys()]
+
+
 def multiagent_mlp_actor_critic(
     env: EnvBase,
     hidden: Sequence[int] = (64, 64),
@@ -108,9 +125,9 @@ def multiagent_mlp_actor_critic(
     act = _activation(activation)
     hidden = tuple(int(h) for h in hidden)
     nets: dict[str, tuple[ProbabilisticActor, ValueOperator]] = {}
-    groups = getattr(env, "group_map", None)
+    groups = agent_groups(env)
     if not groups:
-        raise ValueError("multiagent_mlp_actor_critic needs a multi-agent env with a group_map")
+        raise ValueError("multiagent_mlp_actor_critic needs a multi-agent env with agent groups")
     for group in groups:
         obs_key = (group, observation_key)
         obs_spec = env.observation_spec[obs_key]
@@ -159,3 +176,94 @@ def multiagent_mlp_actor_critic(
         actor(td)
         critic(td)
     return nets
+
+
+class _Concat(nn.Module):
+    """Concatenate features along the last dimension (the raster and numeric branches)."""
+
+    def forward(self, *xs: torch.Tensor) -> torch.Tensor:
+        return torch.cat(xs, -1)
+
+
+def raster_actor_critic(
+    env: EnvBase,
+    share_params: bool = True,
+    pixels_key: str = "pixels",
+    observation_key: str = "observation",
+) -> dict[str, tuple[ProbabilisticActor, TensorDictModule]]:
+    """The network of the authors' AAMAS 2019 paper, per agent group, from TorchRL modules.
+
+    Raster branch: conv 16@8x8 stride 4 -> conv 32@4x4 stride 2 -> FC 256 (``MultiAgentConvNet``
+    + ``MultiAgentMLP``); numeric branch: FC 20 -> FC 20; both concatenated, then FC 10 -> the
+    action logits (actor) and FC 10 -> the state value (critic). The two branches form a trunk
+    shared by actor and critic, as the paper's single network with two heads.
+    """
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import MultiAgentConvNet, MultiAgentMLP
+
+    nets: dict[str, tuple[ProbabilisticActor, TensorDictModule]] = {}
+    for group in agent_groups(env):
+        spec = env.observation_spec[group]
+        if pixels_key not in spec.keys():
+            raise ValueError(
+                f"group {group!r} has no {pixels_key!r} observation; build the env with "
+                "obs_mode='raster' or use multiagent_mlp_actor_critic"
+            )
+        n_agents, channels, h, w = spec[pixels_key].shape[-4:]
+        n_num = spec[observation_key].shape[-1]
+        action_spec = env.full_action_spec[group, "action"]
+        if not isinstance(action_spec, (Categorical, OneHot)):
+            raise TypeError("raster_actor_critic expects discrete actions")
+
+        def ma_mlp(n_in: int, n_out: int, cells: Sequence[int] = (),
+                   n_agents: int = n_agents) -> MultiAgentMLP:
+            return MultiAgentMLP(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
+                                 centralized=False, share_params=share_params,
+                                 num_cells=list(cells), activation_class=nn.ReLU)
+
+        conv = MultiAgentConvNet(n_agents=n_agents, centralized=False, share_params=share_params,
+                                 in_features=channels, num_cells=[16, 32], kernel_sizes=[8, 4],
+                                 strides=[4, 2], activation_class=nn.ReLU)
+        with torch.no_grad():
+            n_conv = conv(torch.zeros(1, n_agents, channels, h, w)).shape[-1]
+        k = lambda name, g=group: (g, name)  # noqa: E731
+        trunk = TensorDictSequential(
+            TensorDictModule(nn.Sequential(conv, ma_mlp(n_conv, 256), nn.ReLU()),
+                             in_keys=[k(pixels_key)], out_keys=[k("raster_features")]),
+            TensorDictModule(nn.Sequential(ma_mlp(n_num, 20, (20,)), nn.ReLU()),
+                             in_keys=[k(observation_key)], out_keys=[k("numeric_features")]),
+            TensorDictModule(_Concat(), in_keys=[k("raster_features"), k("numeric_features")],
+                             out_keys=[k("features")]),
+        )
+        actor = ProbabilisticActor(
+            TensorDictSequential(
+                trunk,
+                TensorDictModule(ma_mlp(256 + 20, action_spec.space.n, (10,)),
+                                 in_keys=[k("features")], out_keys=[k("logits")]),
+            ),
+            in_keys={"logits": k("logits")},
+            out_keys=[k("action")],
+            spec=action_spec,
+            distribution_class=OneHotCategorical if isinstance(action_spec, OneHot)
+            else torch.distributions.Categorical,
+            return_log_prob=True,
+        )
+        critic = TensorDictSequential(
+            trunk,
+            TensorDictModule(ma_mlp(256 + 20, 1, (10,)), in_keys=[k("features")],
+                             out_keys=[k("state_value")]),
+        )
+        nets[group] = (actor, critic)
+    return nets
+
+
+def traffic_actor_critic(
+    env: EnvBase,
+    share_params: bool = True,
+    hidden: Sequence[int] = (64, 64),
+) -> dict[str, tuple[ProbabilisticActor, TensorDictModule]]:
+    """The default nets of a traffic env: the paper's raster net in raster mode, else an MLP."""
+    groups = agent_groups(env)
+    if groups and "pixels" in env.observation_spec[groups[0]].keys():
+        return raster_actor_critic(env, share_params=share_params)
+    return multiagent_mlp_actor_critic(env, hidden=hidden, share_params=share_params)

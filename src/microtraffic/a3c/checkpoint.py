@@ -16,7 +16,7 @@ import torch
 
 FORMAT = "microtraffic.a3c/1"
 
-__all__ = ["save_checkpoint", "load_checkpoint", "FORMAT"]
+__all__ = ["save_checkpoint", "load_checkpoint", "export_policy", "FORMAT"]
 
 
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Path:
@@ -24,6 +24,9 @@ def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Pa
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp's 0600 would hide the checkpoint from the group
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save({"format": FORMAT, **payload}, f)
@@ -49,3 +52,12 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         found = data.get("format") if isinstance(data, dict) else type(data).__name__
         raise ValueError(f"{str(path)!r} has format {found!r}; expected {FORMAT!r}")
     return data
+
+
+def export_policy(source: str | os.PathLike[str], target: str | os.PathLike[str]) -> Path:
+    """A small copy of a checkpoint for inference: nets, counters, config and meta, without
+    the optimiser statistics (which triple the size and only matter to resume training)."""
+    data = load_checkpoint(source)
+    data.pop("format")
+    data["optimizers"] = {}
+    return save_checkpoint(target, data)

@@ -179,6 +179,7 @@ class A3C:
         bar = self._make_bar()
         window: deque[float] = deque(maxlen=cfg.return_window)  # every group's episodes
         windows: dict[str, deque[float]] = {}  # per group
+        losses: dict[int, dict[str, float]] = {}  # latest loss terms of each worker
         worker_updates = {r: 0 for r in range(cfg.num_workers)}
         worker_spans: dict[int, tuple[float, float]] = {}
         procs = [
@@ -210,6 +211,8 @@ class A3C:
                         windows.setdefault(key, deque(maxlen=cfg.return_window)).extend(rets)
                         self.episodes += len(rets)
                     worker_updates[rank] += payload["updates"]
+                    if payload["losses"]:
+                        losses[rank] = payload["losses"]
                     first, last = payload["span"]
                     if first is not None:
                         worker_spans[rank] = (worker_spans.get(rank, (first,))[0], last)
@@ -243,14 +246,7 @@ class A3C:
                     bar.refresh()
                 if logger is not None and now - last_log >= cfg.log_interval:
                     last_log = now
-                    logger.log_scalar("frames_per_second", fps, step=self.frames)
-                    if window:
-                        logger.log_scalar("episode_return", recent, step=self.frames)
-                    for key, w in windows.items():
-                        if key and w:
-                            logger.log_scalar(f"episode_return/{key}", sum(w) / len(w),
-                                              step=self.frames)
-                    logger.log_scalar("updates", self.updates, step=self.frames)
+                    self._log(logger, fps, window, windows, losses)
                 if (cfg.checkpoint_interval is not None and self.checkpoint_path is not None
                         and now - last_ckpt >= cfg.checkpoint_interval):
                     last_ckpt = now
@@ -267,10 +263,27 @@ class A3C:
         self.elapsed = start_elapsed + time.monotonic() - start
         if error is not None:
             raise WorkerError(error)
+        if logger is not None:
+            fps = (self.frames - start_frames) / max(self.elapsed - start_elapsed, 1e-9)
+            self._log(logger, fps, window, windows, losses)
         ckpt = self.save() if self.checkpoint_path is not None else None
         return TrainResult(self.frames, self.updates, self.episodes, self.elapsed,
                            list(window), {k: list(w) for k, w in windows.items()}, interrupted,
                            ckpt, worker_updates, worker_spans, solved_at)
+
+    def _log(self, logger: Any, fps: float, window: deque[float],
+             windows: dict[str, deque[float]], losses: dict[int, dict[str, float]]) -> None:
+        step = self.frames
+        logger.log_scalar("frames_per_second", fps, step=step)
+        logger.log_scalar("updates", self.updates, step=step)
+        if window:
+            logger.log_scalar("episode_return", sum(window) / len(window), step=step)
+        for key, w in windows.items():
+            if key and w:
+                logger.log_scalar(f"episode_return/{key}", sum(w) / len(w), step=step)
+        for name in sorted({k for d in losses.values() for k in d}):
+            vals = [d[name] for d in losses.values() if name in d]
+            logger.log_scalar(name, sum(vals) / len(vals), step=step)
 
     @staticmethod
     def _drain_error(shared: Shared) -> str | None:

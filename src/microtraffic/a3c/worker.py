@@ -85,6 +85,9 @@ class _Learner:
     loss: A3CLoss
     copy: WeightCopier
 
+    def __post_init__(self) -> None:
+        self.params = list(self.local.parameters())
+
 
 class _Stats:
     """Per-worker tallies, sent to the parent every ``interval`` seconds."""
@@ -102,8 +105,8 @@ class _Stats:
         return time.monotonic() - self.last >= self.interval
 
     def flush(self) -> dict[str, Any]:
-        msg = {"returns": self.returns, "updates": self.updates, "span": (self.first_update,
-               self.last_update), **self.losses}
+        msg = {"returns": self.returns, "updates": self.updates, "losses": dict(self.losses),
+               "span": (self.first_update, self.last_update)}
         self.returns, self.updates, self.last = {}, 0, time.monotonic()
         return msg
 
@@ -145,10 +148,11 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
     ended = torch.zeros(env.batch_size, dtype=torch.bool)  # lanes done since the last push
     try:
         for batch in collector:
-            for learner in learners.values():
+            for key, learner in learners.items():
                 out = learner.loss(batch)
                 A3CLoss.total(out).backward()  # lines 19-23: accumulate over the segment
-                stats.losses = {k: v.item() for k, v in out.items()}
+                prefix = f"{key}/" if key else ""
+                stats.losses.update({prefix + k: v.item() for k, v in out.items()})
             for key, tracker in trackers.items():
                 stats.returns.setdefault(key, []).extend(tracker.update(batch))
             with shared.frames.get_lock():
@@ -182,9 +186,8 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
 
 def _push(learner: _Learner, config: A3CConfig, lock: Any) -> None:
     """Lines 24-25: update the global nets with the local gradients, then re-copy them."""
-    params = list(learner.local.parameters())
     if config.max_grad_norm is not None:
-        torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(learner.params, config.max_grad_norm)
     push_gradients(learner.local, learner.global_)
     if lock is None:
         learner.optimizer.step()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from torchrl.envs import EnvBase
@@ -23,12 +24,32 @@ def make(name: str, **kwargs: Any) -> EnvBase:
     return env
 
 
+def make_with_transforms(
+    name: str,
+    transforms: Sequence[tuple[str, Mapping[str, Any]]] | None = None,
+    **kwargs: Any,
+) -> EnvBase:
+    """``make(name, **kwargs)`` wrapped in the named transform plugins, in order.
+
+    Everything is plain data (names and kwargs), so a ``functools.partial`` of this function is
+    a picklable env factory for A3C workers and can be stored in a checkpoint.
+    """
+    from torchrl.envs import TransformedEnv
+
+    from microtraffic import transforms as registry
+
+    env = make(name, **kwargs)
+    for tname, tkwargs in transforms or ():
+        env = TransformedEnv(env, registry.make(tname, **dict(tkwargs)))
+    return env
+
+
 def available() -> list[str]:
     """Names of the installed environment plugins."""
     return plugins.names(plugins.ENVS)
 
 
-__all__ = ["make", "available"]
+__all__ = ["make", "make_with_transforms", "available"]
 
 
 def make_pettingzoo(name: str, **kwargs: Any) -> Any:

@@ -1,0 +1,473 @@
+"""TorchRL face of the simulator: one agent group per typology, vehicles that come and go.
+
+``batch_size`` is ``[num_envs]``. Per group ``g`` with ``n`` slots the tensordict holds
+``(g, "action")``, ``(g, "observation")`` ``[E, n, F]``, in raster mode ``(g, "pixels")``
+``[E, n, C, H, W]``, ``(g, "reward")`` and ``(g, "reward_terms", term)`` ``[E, n, 1]``,
+``(g, "done" | "terminated" | "truncated")`` ``[E, n, 1]``, ``(g, "mask")`` ``[E, n]``,
+``(g, "is_init")`` ``[E, n, 1]`` and diagnostics under ``(g, "info")``. The root done flags stay
+False (the world runs on) unless ``max_steps`` is set. See ``docs/simulator.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from microtraffic import plugins
+from microtraffic.agents.idm import IDMParams, idm_accel
+from microtraffic.agents.typologies import Typology, validate_actions
+from microtraffic.sim import layouts
+from microtraffic.sim.features import features, num_features
+from microtraffic.sim.network import Network, RoadNetwork
+from microtraffic.sim.world import NEUTRAL_WEIGHTS, REWARD_TERMS, World
+
+OBS_MODES = ("features", "raster")
+ACTION_MODES = ("discrete", "continuous")
+INFO_FLAGS = ("arrived", "crashed", "timed_out")
+INFO_VALUES = ("speed", "travel_time", "entry_gap")
+RASTER_NUMERIC = 4
+
+
+def resolve_typology(name: str | Typology) -> Typology:
+    """A typology by its registered name (``microtraffic.agent_types``), or the object itself."""
+    if isinstance(name, Typology):
+        return name
+    if not isinstance(name, str):
+        raise TypeError(f"a typology is named by a string, got {type(name).__name__}")
+    try:
+        obj = plugins.load(plugins.AGENT_TYPES, name)
+    except plugins.UnknownPluginError:
+        available = ", ".join(plugins.names(plugins.AGENT_TYPES)) or "none"
+        raise ValueError(
+            f"unknown typology {name!r}; expected one of the registered agent types: {available}"
+        ) from None
+    if not isinstance(obj, Typology):
+        raise TypeError(f"agent type {name!r} is a {type(obj).__name__}, expected a Typology")
+    return obj
+
+
+def _counts(arg: Mapping[Any, int] | None, what: str) -> dict[Any, int]:
+    if arg is None:
+        return {}
+    if not isinstance(arg, Mapping):
+        raise TypeError(f"{what} must map typology names to slot counts, got {arg!r}")
+    out = {}
+    for name, n in arg.items():
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"{what}[{name!r}] must be an integer >= 1, got {n!r}")
+        out[name] = n
+    return out
+
+
+class TrafficEnv(EnvBase):
+    """Batched traffic environment on any compiled layout (see the module docstring).
+
+    ``layout`` is a :class:`~microtraffic.sim.network.Network` or a
+    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here).
+    """
+
+    def __init__(
+        self,
+        layout: Network | RoadNetwork,
+        *,
+        num_envs: int = 1,
+        typologies: Mapping[str | Typology, int] | None = None,
+        obs_mode: str = "features",
+        dt: float = 0.2,
+        density: float = 0.3,
+        max_vehicle_steps: int = 300,
+        action_mode: str = "discrete",
+        actions: Sequence[float] | Mapping[str, Sequence[float]] | None = None,
+        background: Mapping[str | Typology, int] | None = None,
+        background_driver: IDMParams | None = None,
+        reward_weights: Mapping[str, float] | None = None,
+        max_steps: int | None = None,
+        neighbours: int = 4,
+        raster_size: int = 84,
+        raster_extent: float = 50.0,
+        raster_frames: int = 4,
+        spawn_speed: float = 5.0,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ) -> None:
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"unknown obs_mode {obs_mode!r}; expected one of {list(OBS_MODES)}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(
+                f"unknown action_mode {action_mode!r}; expected one of {list(ACTION_MODES)}"
+            )
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+            raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}")
+        learners = _counts({"car": 8} if typologies is None else typologies, "typologies")
+        if not learners:
+            raise ValueError("typologies must name at least one learning typology")
+        extra = _counts(background, "background")
+        weights = dict(NEUTRAL_WEIGHTS)
+        for k, w in (reward_weights or {}).items():
+            if k not in REWARD_TERMS:
+                raise ValueError(f"unknown reward term {k!r}; expected one of {list(REWARD_TERMS)}")
+            weights[k] = float(w)
+        device = torch.device(device)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        net = layout.compile() if isinstance(layout, RoadNetwork) else layout
+        if not isinstance(net, Network):
+            raise TypeError(f"layout must be a Network or RoadNetwork, got {type(layout).__name__}")
+
+        self.num_envs = num_envs
+        self.obs_mode, self.action_mode = obs_mode, action_mode
+        self.max_steps = max_steps
+        self.neighbours = int(neighbours)
+        self.reward_weights = weights
+        self.background_driver = background_driver or IDMParams()
+        self.groups: list[str] = [
+            k.name if isinstance(k, Typology) else k for k in learners
+        ]
+        self.typologies: dict[str, Typology] = {}
+        self.group_slices: dict[str, slice] = {}
+        slot_params = []
+        for key, n in learners.items():
+            typ = resolve_typology(key)
+            g = typ.name
+            if g in self.typologies:
+                raise ValueError(f"typology {g!r} is listed twice")
+            acts = actions.get(g) if isinstance(actions, Mapping) else actions
+            if acts is not None:
+                validate_actions(acts, typ.params, where=f"actions for {g!r}")
+                typ = typ.with_actions(acts)
+            self.typologies[g] = typ
+            self.group_slices[g] = slice(len(slot_params), len(slot_params) + n)
+            slot_params += [typ.params] * n
+        self.n_learner_slots = len(slot_params)
+        self.background_typologies: dict[str, Typology] = {}
+        for g, n in extra.items():
+            typ = resolve_typology(g)
+            self.background_typologies[typ.name] = typ
+            slot_params += [typ.params] * n
+        self.slot_typology: list[str] = []
+        for g, n in zip(self.groups, learners.values()):
+            self.slot_typology += [g] * n
+        for g, n in extra.items():
+            self.slot_typology += [self.background_typologies[resolve_typology(g).name].name] * n
+        self._gen = torch.Generator(device=device)
+        self._gen.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item())
+                              if seed is None else int(seed))
+        self.world = World(
+            net,
+            slot_params,
+            num_envs,
+            dt=dt,
+            density=density,
+            max_vehicle_steps=max_vehicle_steps,
+            spawn_speed=spawn_speed,
+            device=device,
+            generator=self._gen,
+        )
+        self.action_values = {
+            g: torch.tensor(t.actions, dtype=torch.float32, device=device)
+            for g, t in self.typologies.items()
+        }
+        self.raster = None
+        if obs_mode == "raster":
+            from microtraffic.sim.raster import Rasterizer
+
+            self.raster = Rasterizer(
+                self.world, size=raster_size, extent=raster_extent, frames=raster_frames
+            )
+        self._last_action = torch.zeros(num_envs, self.world.N, device=device)
+        self._last: TensorDictBase | None = None
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        E, dev = self.num_envs, self.device
+        obs, act, rew, done = {}, {}, {}, {}
+        for g in self.groups:
+            n = self.group_slices[g].stop - self.group_slices[g].start
+            shp = (E, n)
+            f = RASTER_NUMERIC if self.obs_mode == "raster" else num_features(self.neighbours)
+            entries: dict[str, Any] = {
+                "observation": Unbounded((E, n, f), dtype=torch.float32, device=dev),
+                "mask": Categorical(2, shp, dtype=torch.bool, device=dev),
+                "is_init": Categorical(2, (E, n, 1), dtype=torch.bool, device=dev),
+                "reward_terms": Composite(
+                    {t: Unbounded((E, n, 1), device=dev) for t in REWARD_TERMS},
+                    shape=shp, device=dev,
+                ),
+                "info": Composite(
+                    {
+                        **{k: Unbounded((E, n, 1), device=dev) for k in INFO_VALUES},
+                        **{k: Categorical(2, (E, n, 1), dtype=torch.bool, device=dev)
+                           for k in INFO_FLAGS},
+                    },
+                    shape=shp, device=dev,
+                ),
+            }
+            if self.raster is not None:
+                c, h, w = self.raster.shape
+                entries["pixels"] = Unbounded((E, n, c, h, w), dtype=torch.float32, device=dev)
+            obs[g] = Composite(entries, shape=shp, device=dev)
+            acts = self.typologies[g].actions
+            if self.action_mode == "discrete":
+                a_spec = Categorical(len(acts), shp, dtype=torch.int64, device=dev)
+            else:
+                a_spec = Bounded(min(acts), max(acts), (E, n, 1), dtype=torch.float32, device=dev)
+            act[g] = Composite(action=a_spec, shape=shp, device=dev)
+            rew[g] = Composite(reward=Unbounded((E, n, 1), device=dev), shape=shp, device=dev)
+            done[g] = Composite(
+                {k: Categorical(2, (E, n, 1), dtype=torch.bool, device=dev)
+                 for k in ("done", "terminated", "truncated")},
+                shape=shp, device=dev,
+            )
+        for k in ("done", "terminated", "truncated"):
+            done[k] = Categorical(2, (E, 1), dtype=torch.bool, device=dev)
+        self.observation_spec = Composite(obs, shape=(E,), device=dev)
+        self.action_spec = Composite(act, shape=(E,), device=dev)
+        self.reward_spec = Composite(rew, shape=(E,), device=dev)
+        self.done_spec = Composite(done, shape=(E,), device=dev)
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self._gen.manual_seed(int(seed))
+
+    # ------------------------------------------------------------------ API helpers
+    @property
+    def dt(self) -> float:
+        return self.world.dt
+
+    def set_target_speed(self, group: str, speed: torch.Tensor) -> None:
+        """Per-agent target speed ``[E, n]`` (m/s) of the speed reward term for ``group``'s
+        current vehicles (reset to the typology's cruise speed when a vehicle spawns)."""
+        sl = self._slice(group)
+        self.world.target_speed[:, sl] = speed.reshape(self.num_envs, -1).to(self.device)
+
+    def _slice(self, group: str) -> slice:
+        if group not in self.group_slices:
+            raise KeyError(f"unknown group {group!r}; groups: {self.groups}")
+        return self.group_slices[group]
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        envs = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            envs = tensordict.get("_reset").reshape(self.num_envs)
+            if not bool(envs.any()):
+                if self._last is not None:  # only agent-level resets: the world runs on
+                    return self._last.clone(recurse=False)
+                envs = None
+        spawned = self.world.reset(envs)
+        if self.raster is not None:
+            self.raster.reset(envs)
+        if envs is None:
+            self._last_action.zero_()
+        else:
+            self._last_action[envs] = 0.0
+        E, N = self.num_envs, self.world.N
+        zeros = torch.zeros(E, N, device=self.device)
+        false = torch.zeros(E, N, dtype=torch.bool, device=self.device)
+        nan = torch.full((E, N), math.nan, device=self.device)
+        td = self._output(
+            is_init=spawned,
+            terms={t: zeros for t in REWARD_TERMS},
+            reward=None,
+            terminated=false,
+            truncated=false,
+            flags={k: false for k in INFO_FLAGS},
+            values={"speed": self.world.v, "travel_time": nan, "entry_gap": nan},
+            root_truncated=torch.zeros(E, 1, dtype=torch.bool, device=self.device),
+            advance=False,
+        )
+        self._last = td
+        return td
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Reset only worlds whose root ``done`` is set: a vehicle's own end never resets the
+        world (TorchRL would otherwise call ``reset`` after every arrival and then copy the
+        whole tensordict to keep it unchanged)."""
+        done = tensordict.get("done", None)
+        if done is not None and not bool(done.any()):
+            return tensordict
+        return super().maybe_reset(tensordict)
+
+    def _accelerations(self, tensordict: TensorDictBase) -> torch.Tensor:
+        w = self.world
+        accel = torch.zeros(self.num_envs, w.N, device=self.device)
+        for g in self.groups:
+            sl = self.group_slices[g]
+            action = tensordict.get((g, "action"))
+            if self.action_mode == "discrete":
+                a = self.action_values[g][action.long().reshape(self.num_envs, -1)]
+            else:
+                lo, hi = self.action_values[g].min(), self.action_values[g].max()
+                a = action.reshape(self.num_envs, -1).to(torch.float32).clamp(lo, hi)
+            accel[:, sl] = a
+            target = tensordict.get((g, "target_speed"), None)
+            if target is not None:
+                w.target_speed[:, sl] = target.reshape(self.num_envs, -1).to(w.target_speed)
+        if w.N > self.n_learner_slots:
+            bg = slice(self.n_learner_slots, w.N)
+            ia = idm_accel(w.interaction, w.v, w.target_speed, w.length, self.background_driver)
+            accel[:, bg] = ia[:, bg]
+        return accel
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        w = self.world
+        accel = self._accelerations(tensordict)
+        out = w.step(accel)
+        self._last_action = torch.where(out.acted, accel, torch.zeros_like(accel))
+        terms = out.terms
+        reward = sum(self.reward_weights[t] * terms[t] for t in REWARD_TERMS)
+        root_trunc = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
+        truncated = out.timed_out
+        if self.max_steps is not None:
+            root_trunc = (w.steps >= self.max_steps)[:, None]
+            truncated = truncated | (root_trunc & w.active & ~w.ending)
+        terminated = out.arrived | out.crashed
+        td = self._output(
+            is_init=out.is_init,
+            terms=terms,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            flags={"arrived": out.arrived, "crashed": out.crashed, "timed_out": out.timed_out},
+            values={"speed": w.v, "travel_time": out.travel_time, "entry_gap": out.entry_gap},
+            root_truncated=root_trunc,
+        )
+        self._last = td.exclude(*[(g, "reward") for g in self.groups])
+        return td
+
+    def _output(self, *, is_init, terms, reward, terminated, truncated, flags, values,
+                root_truncated, advance: bool = True) -> TensorDictBase:
+        w = self.world
+        E, dev = self.num_envs, self.device
+        mask = w.active
+        if self.obs_mode == "features":
+            obs = features(w, self.neighbours)
+            pixels = None
+        else:
+            obs = self._numeric()
+            pixels = self.raster.render(slice(0, self.n_learner_slots), advance=advance)
+        data: dict[str, Any] = {}
+        for g in self.groups:
+            sl = self.group_slices[g]
+            m = mask[:, sl]
+            m1 = m[..., None]
+
+            def col(x: torch.Tensor, sl=sl, m1=m1) -> torch.Tensor:
+                x = x[:, sl, None]
+                return torch.where(m1, x, torch.zeros_like(x))
+
+            group: dict[str, Any] = {
+                "observation": obs[:, sl],
+                "mask": m,
+                "is_init": is_init[:, sl, None],
+                "done": (terminated | truncated)[:, sl, None],
+                "terminated": terminated[:, sl, None],
+                "truncated": truncated[:, sl, None],
+                "reward_terms": TensorDict(
+                    {t: col(terms[t]) for t in REWARD_TERMS}, batch_size=m.shape, device=dev
+                ),
+                "info": TensorDict(
+                    {
+                        **{k: flags[k][:, sl, None] for k in INFO_FLAGS},
+                        "speed": col(values["speed"]),
+                        "travel_time": values["travel_time"][:, sl, None],
+                        "entry_gap": values["entry_gap"][:, sl, None],
+                    },
+                    batch_size=m.shape,
+                    device=dev,
+                ),
+            }
+            if reward is not None:
+                group["reward"] = col(reward.float())
+            if pixels is not None:
+                group["pixels"] = pixels[:, sl]
+            data[g] = TensorDict(group, batch_size=m.shape, device=dev)
+        data["done"] = root_truncated.clone()
+        data["terminated"] = torch.zeros_like(root_truncated)
+        data["truncated"] = root_truncated
+        return TensorDict(data, batch_size=[E], device=self.device)
+
+    def _numeric(self) -> torch.Tensor:
+        w = self.world
+        out = torch.stack(
+            [
+                w.v / 10.0,
+                self._last_action / 3.0,
+                (w.remaining() / 100.0).clamp(-1.0, 2.0),
+                w.age.float() / w.max_vehicle_steps,
+            ],
+            -1,
+        )
+        return torch.where(w.active[..., None], out, torch.zeros_like(out))
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, env_index: int = 0, size: int = 512, style: torch.Tensor | None = None):
+        """RGB top view ``[size, size, 3]`` uint8 of environment ``env_index``."""
+        from microtraffic.eval.render import render_top_view
+
+        return render_top_view(self, env_index=env_index, size=size, style=style)
+
+
+def _layout_kwargs(kw: dict[str, Any], names: Sequence[str]) -> dict[str, Any]:
+    return {k: kw.pop(k) for k in list(kw) if k in names}
+
+
+def make_roundabout(
+    num_envs: int = 1,
+    typologies: Mapping[str, int] | None = None,
+    obs_mode: str = "features",
+    arms: int = 3,
+    radius: float = 15.0,
+    arm_length: float = 40.0,
+    **kwargs: Any,
+) -> TrafficEnv:
+    """Single-lane roundabout (default: three arms, ring radius 15 m, 40 m arms, 8 cars)."""
+    lay = _layout_kwargs(kwargs, ("lane_width", "angles"))
+    net = _cached_roundabout(arms, float(radius), float(arm_length),
+                             float(lay.get("lane_width", 3.5)),
+                             tuple(lay["angles"]) if lay.get("angles") is not None else None)
+    return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode, **kwargs)
+
+
+def make_intersection(
+    num_envs: int = 1,
+    typologies: Mapping[str, int] | None = None,
+    obs_mode: str = "features",
+    arms: int = 4,
+    arm_length: float = 40.0,
+    **kwargs: Any,
+) -> TrafficEnv:
+    """Unsignalised four-arm intersection: major road east-west, give way from north/south."""
+    lay = _layout_kwargs(kwargs, ("lane_width",))
+    net = _cached_intersection(arms, float(arm_length), float(lay.get("lane_width", 3.5)))
+    return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode, **kwargs)
+
+
+_CACHE: dict[tuple, Network] = {}
+
+
+def _cached_roundabout(arms, radius, arm_length, lane_width, angles) -> Network:
+    key = ("roundabout", arms, radius, arm_length, lane_width, angles)
+    if key not in _CACHE:
+        _CACHE[key] = layouts.roundabout(arms, radius, arm_length, lane_width, angles)
+    return _CACHE[key]
+
+
+def _cached_intersection(arms, arm_length, lane_width) -> Network:
+    key = ("intersection", arms, arm_length, lane_width)
+    if key not in _CACHE:
+        _CACHE[key] = layouts.intersection(arms, arm_length, lane_width)
+    return _CACHE[key]
+
+
+__all__ = ["TrafficEnv", "make_intersection", "make_roundabout", "resolve_typology"]

@@ -1,0 +1,112 @@
+"""Traffic metrics of a policy in a traffic env: how vehicles end, how fast, how they merge.
+
+Per agent group, over a fixed number of world steps: the positive-ending ratio (arrived /
+ended), crash and timeout ratios, mean speed over the vehicle-steps on the road, mean travel
+time of the vehicles that arrived, the mean accepted gap at the conflict-zone entry, and the
+throughput in vehicles per minute and environment.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+
+@dataclass
+class TrafficMetrics:
+    """What :func:`traffic_metrics` measures for one group."""
+
+    ended: int
+    arrived: int
+    crashed: int
+    timed_out: int
+    vehicle_steps: int
+    mean_speed: float
+    mean_travel_time: float
+    mean_entry_gap: float
+    throughput_per_min: float
+
+    @property
+    def positive_ratio(self) -> float:
+        return self.arrived / self.ended if self.ended else math.nan
+
+    @property
+    def crash_ratio(self) -> float:
+        return self.crashed / self.ended if self.ended else math.nan
+
+    @property
+    def timeout_ratio(self) -> float:
+        return self.timed_out / self.ended if self.ended else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "positive_ratio": self.positive_ratio,
+                "crash_ratio": self.crash_ratio, "timeout_ratio": self.timeout_ratio}
+
+
+class _Tally:
+    def __init__(self) -> None:
+        self.ended = self.arrived = self.crashed = self.timed_out = 0
+        self.steps = 0
+        self.speed = 0.0
+        self.travel: list[torch.Tensor] = []
+        self.gaps: list[torch.Tensor] = []
+
+    def add(self, nxt: Any, acted: torch.Tensor) -> None:
+        info = nxt["info"]
+        done = nxt["done"].squeeze(-1)
+        self.ended += int(done.sum())
+        self.arrived += int(info["arrived"].squeeze(-1)[done].sum())
+        self.crashed += int(info["crashed"].squeeze(-1)[done].sum())
+        self.timed_out += int(info["timed_out"].squeeze(-1)[done].sum())
+        self.steps += int(acted.sum())
+        self.speed += float(info["speed"].squeeze(-1)[acted].sum())
+        arrived = info["arrived"].squeeze(-1) & done
+        self.travel.append(info["travel_time"].squeeze(-1)[arrived])
+        gap = info["entry_gap"].squeeze(-1)
+        self.gaps.append(gap[~torch.isnan(gap)])
+
+    def result(self, minutes: float) -> TrafficMetrics:
+        travel = torch.cat(self.travel) if self.travel else torch.zeros(0)
+        gaps = torch.cat(self.gaps) if self.gaps else torch.zeros(0)
+        return TrafficMetrics(
+            ended=self.ended, arrived=self.arrived, crashed=self.crashed,
+            timed_out=self.timed_out, vehicle_steps=self.steps,
+            mean_speed=self.speed / self.steps if self.steps else math.nan,
+            mean_travel_time=float(travel.mean()) if travel.numel() else math.nan,
+            mean_entry_gap=float(gaps.mean()) if gaps.numel() else math.nan,
+            throughput_per_min=self.arrived / minutes if minutes else math.nan,
+        )
+
+
+def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 1000, *,
+                    deterministic: bool = False, groups: list[str] | None = None
+                    ) -> dict[str, TrafficMetrics]:
+    """Run ``policy`` for ``steps`` world steps on every lane and measure each group.
+
+    The policy samples its actions by default (it is evaluated as it was trained);
+    ``deterministic=True`` takes the mode of its distribution instead.
+    """
+    if steps < 1:
+        raise ValueError(f"steps={steps!r}; expected a positive integer")
+    from microtraffic.nets import agent_groups
+
+    groups = groups or agent_groups(env)
+    dt = float(getattr(env, "dt", None) or env.base_env.dt)
+    lanes = max(1, env.batch_size.numel())
+    tallies = {g: _Tally() for g in groups}
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with torch.no_grad(), set_exploration_type(mode):
+        td = env.reset()
+        for _ in range(steps):
+            td, td_next = env.step_and_maybe_reset(policy(td))
+            for g in groups:
+                tallies[g].add(td["next", g], td[g, "mask"])
+            td = td_next
+    minutes = steps * dt / 60.0 * lanes
+    return {g: t.result(minutes) for g, t in tallies.items()}

@@ -1,0 +1,85 @@
+"""Compact feature observation, for fast CPU training.
+
+Per vehicle, ``8 + 5 * k`` floats, each roughly in [-1, 1]:
+
+* own: speed / ``v_ref``, last acceleration / 3, distance to the next conflict point / ``d_ref``
+  (1 if none), whether it gives way there, gap to the leader / ``d_ref`` (1 if none), leader
+  speed / ``v_ref``, distance to goal / 100, elapsed time / time limit;
+* the ``k`` nearest vehicles (by their distance to the shared conflict point) on routes that
+  conflict with the own route ahead: present flag, their distance to that point / ``d_ref``,
+  their speed / ``v_ref``, whether they have priority, the own distance to that point / ``d_ref``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from microtraffic.sim.world import World
+
+OWN_FEATURES = 8
+PER_NEIGHBOUR = 5
+
+
+def num_features(k: int) -> int:
+    """Length of the feature vector with ``k`` neighbours."""
+    return OWN_FEATURES + PER_NEIGHBOUR * k
+
+
+def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0) -> Tensor:
+    """Feature observation ``[E, N, 8 + 5 k]`` (zeros for empty slots)."""
+    it = world.interaction
+    E, N = world.E, world.N
+    # next conflict point ahead on the own route, with any vehicle (alive) that shares it
+    ahead = it.valid & (it.d_point > -0.5)
+    d_pt = torch.where(ahead, it.d_point, torch.inf)
+    d_next = d_pt.amin((-1, -2))
+    d_next_k = d_pt.amin(-1)  # [E, N, N] nearest conflict with j
+    # does the ego yield at its nearest conflict?
+    is_next = ahead & (d_pt <= d_next[:, :, None, None] + 1e-3)
+    yield_next = (is_next & it.yields).any(-1).any(-1)
+    own = [
+        world.v / v_ref,
+        world.accel / 3.0,
+        torch.where(torch.isinf(d_next), 1.0, (d_next / d_ref).clamp(-1.0, 1.0)),
+        yield_next.float(),
+        torch.where(torch.isinf(it.leader_gap), 1.0, (it.leader_gap / d_ref).clamp(-1.0, 1.0)),
+        it.leader_speed / v_ref,
+        (world.remaining() / 100.0).clamp(-1.0, 2.0),
+        world.age.float() / world.max_vehicle_steps,
+    ]
+    # neighbours: for each j, the conflict with the smallest own distance
+    if d_pt.shape[-1] == 1:
+
+        def pick(t: Tensor) -> Tensor:
+            return t[..., 0]
+
+    else:
+        kk = d_pt.argmin(-1, keepdim=True)  # [E, N, N, 1]
+
+        def pick(t: Tensor) -> Tensor:
+            return torch.gather(t, -1, kk).squeeze(-1)
+
+    has = torch.isfinite(d_next_k) & pick(it.other_coming)
+    o_dist = pick(it.other_d_point)
+    key = torch.where(has, o_dist.abs(), torch.inf)
+    n_take = min(k, N)
+    best, j = key.topk(n_take, dim=-1, largest=False)
+    present = torch.isfinite(best)
+    # all per-pair columns at once, then one gather of the chosen neighbours
+    pair = torch.stack(
+        [
+            torch.ones_like(o_dist),
+            (o_dist / d_ref).clamp(-1.0, 1.0),
+            world.v[:, None, :].expand(E, N, N) / v_ref,
+            pick(it.yields).float(),
+            (d_next_k / d_ref).clamp(-1.0, 1.0),
+        ],
+        -1,
+    )  # [E, N, N, 5]
+    neigh = torch.gather(pair, 2, j[..., None].expand(E, N, n_take, PER_NEIGHBOUR))
+    neigh = neigh * present[..., None]
+    if n_take < k:
+        neigh = torch.cat([neigh, neigh.new_zeros(E, N, k - n_take, PER_NEIGHBOUR)], 2)
+    out = torch.cat([torch.stack(own, -1), neigh.reshape(E, N, -1)], -1)
+    return torch.where(world.active[..., None], out, torch.zeros_like(out))

@@ -1,0 +1,100 @@
+"""The driving-style transform: resampled at spawns, fixed for a life, in specs and reward."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from microtraffic import transforms
+from microtraffic.envs import make
+from microtraffic.transforms.style import DEFAULT_WEIGHTS, DrivingStyle
+
+
+def _env(**style):
+    base = make("roundabout", num_envs=3, typologies={"car": 6}, seed=0)
+    return TransformedEnv(base, transforms.make("style", seed=1, **style))
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = _env()
+    torch.manual_seed(0)
+    return env, env.rollout(250, break_when_any_done=False)
+
+
+def test_registered_and_specs_pass():
+    env = _env()
+    assert isinstance(env.transform, DrivingStyle)
+    check_env_specs(env)
+    base_f = env.base_env.observation_spec["car", "observation"].shape[-1]
+    assert env.observation_spec["car", "observation"].shape[-1] == base_f + 2
+
+
+def test_resampled_exactly_at_spawns_and_fixed_for_a_life(rollout):
+    _, r = rollout
+    init = r["next", "car", "is_init"].squeeze(-1)
+    assert init.sum() > 10  # vehicles did spawn during the rollout
+    for key in ("aggressiveness", "target_speed"):
+        before = r["car", "style", key].squeeze(-1)
+        after = r["next", "car", "style", key].squeeze(-1)
+        changed = before != after
+        assert torch.equal(changed, init)  # a new draw at each spawn, and only then
+    a = r["car", "style", "aggressiveness"]
+    v = r["car", "style", "target_speed"]
+    assert a.min() >= 0 and a.max() <= 1 and v.min() >= 4.5 and v.max() <= 8.5
+    assert a.std() > 0.1  # drawn, not constant
+
+
+def test_style_is_appended_to_the_observation(rollout):
+    _, r = rollout
+    obs = r["car", "observation"]
+    mask = r["car", "mask"]
+    shown = obs[..., -2:]
+    a = r["car", "style", "aggressiveness"].squeeze(-1)
+    v = r["car", "style", "target_speed"].squeeze(-1)
+    torch.testing.assert_close(shown[..., 0][mask], a[mask])
+    torch.testing.assert_close(shown[..., 1][mask], v[mask] / 10.0)
+    assert (shown[~mask] == 0).all()
+
+
+def test_reward_is_the_documented_formula(rollout):
+    _, r = rollout
+    nxt = r["next", "car"]
+    t = nxt["reward_terms"]
+    a = r["car", "style", "aggressiveness"]  # the style the acting vehicle had
+    v_star = r["car", "style", "target_speed"]
+    valid = nxt["mask"][..., None]
+    speed = -((nxt["info", "speed"] - v_star).abs() / v_star).clamp(max=1.0)
+    speed = torch.where(valid, speed, torch.zeros_like(speed))
+    w = DEFAULT_WEIGHTS
+    expected = (w["goal"] * t["goal"] + w["crash"] * t["crash"]
+                + (1 - a) * (w["danger"] * t["danger"]
+                             + w["yield_violation"] * t["yield_violation"])
+                + w["indecision"] * t["indecision"] + w["speed"] * speed)
+    torch.testing.assert_close(nxt["reward"], expected)
+    assert (nxt["reward"][~valid] == 0).all()
+    assert t["crash"].abs().sum() > 0  # the rollout did exercise a crash term
+
+
+def test_fixed_values_pin_the_style():
+    env = _env(fixed={"aggressiveness": 0.75, "target_speed": 6.0})
+    r = env.rollout(60, break_when_any_done=False)
+    mask = r["car", "mask"]
+    assert (r["car", "style", "aggressiveness"].squeeze(-1)[mask] == 0.75).all()
+    assert (r["car", "style", "target_speed"].squeeze(-1)[mask] == 6.0).all()
+
+
+@pytest.mark.parametrize("kwargs,pattern", [
+    ({"ranges": {"aggressiveness": (1.0, 0.0)}},
+     r"aggressiveness=\(1.0, 0.0\) is empty or inverted"),
+    ({"ranges": {"target_speed": (5.0, 5.0)}}, r"target_speed=\(5.0, 5.0\) is empty or inverted"),
+    ({"ranges": {"patience": (0.0, 1.0)}}, r"unknown style key 'patience'"),
+    ({"fixed": {"mood": 1.0}}, r"unknown style key 'mood'"),
+    ({"weights": {"comfort": 1.0}}, r"unknown reward term 'comfort'"),
+    ({"fixed": {"target_speed": 0.0}}, r"target_speed must be positive"),
+])
+def test_bad_style_input(kwargs, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        DrivingStyle(**kwargs)

@@ -1,0 +1,171 @@
+"""TorchRL face: specs, agent life cycle (mask, is_init, done), seeding, bad input."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from microtraffic import envs, plugins
+from microtraffic.agents import CAR, IDMPolicy, Typology
+from microtraffic.envs.traffic import TrafficEnv, make_roundabout
+from microtraffic.sim import NEUTRAL_WEIGHTS, REWARD_TERMS, VehicleParams
+
+
+@pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
+@pytest.mark.parametrize("action_mode", ["discrete", "continuous"])
+def test_check_env_specs_features(scenario, action_mode):
+    env = envs.make(scenario, num_envs=3, typologies={"car": 6}, action_mode=action_mode, seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    n_features = env.observation_spec["car", "observation"].shape[-1]
+    assert td["car", "observation"].shape == (3, 6, n_features)
+    assert td["done"].shape == (3, 1)
+
+
+def test_single_env_keeps_the_batch_dimension():
+    env = envs.make("roundabout", num_envs=1, seed=0)
+    td = env.rollout(3, break_when_any_done=False)
+    assert td.batch_size == (1, 3)
+    assert td["next", "car", "reward"].shape == (1, 3, 8, 1)
+    assert td["next", "car", "mask"].shape == (1, 3, 8)
+
+
+def lifecycle_rollout(steps=400, **kw):
+    env = envs.make("roundabout", num_envs=6, seed=1, density=0.5, **kw)
+    td = env.rollout(steps, IDMPolicy(env), break_when_any_done=False)
+    return env, td
+
+
+def test_masks_is_init_and_refills_stay_consistent_over_long_runs():
+    env, td = lifecycle_rollout()
+    root, nxt = td["car"], td["next", "car"]
+    mask, done = root["mask"], root["done"][..., 0]
+    n_mask, n_done, n_init = nxt["mask"], nxt["done"][..., 0], nxt["is_init"][..., 0]
+    # a vehicle that did not end keeps its slot for one more transition
+    assert (n_mask[mask & ~done]).all()
+    # after its last transition the slot is empty for at least one step
+    assert not n_mask[done].any()
+    # a new vehicle only appears in a slot that was empty
+    assert not (n_init & mask).any()
+    assert (n_mask[n_init]).all()
+    # done only where a vehicle is, and the slot refills (vehicles come and go)
+    assert not (n_done & ~n_mask).any()
+    assert int(n_done.sum()) > 20 and int(n_init.sum()) > 20
+    # consecutive steps chain: root at t + 1 is next at t
+    assert torch.equal(nxt["mask"][:, :-1], root["mask"][:, 1:])
+    # empty slots are zeros with no reward and no done
+    empty = ~n_mask
+    assert nxt["observation"][empty].abs().sum() == 0
+    assert nxt["reward"][empty].abs().sum() == 0
+    # the reward is the documented neutral combination of the terms
+    combo = sum(NEUTRAL_WEIGHTS[t] * nxt["reward_terms", t] for t in REWARD_TERMS)
+    torch.testing.assert_close(nxt["reward"], combo)
+    # diagnostics: travel time exactly at the end of a life, arrived vehicles got the goal term
+    tt = nxt["info", "travel_time"][..., 0]
+    assert torch.isfinite(tt[n_done]).all() and torch.isnan(tt[~n_done]).all()
+    arrived = nxt["info", "arrived"][..., 0]
+    assert (nxt["reward_terms", "goal"][..., 0][arrived] == 1).all()
+    assert int(arrived.sum()) > 0
+    assert (td["next", "done"] == False).all()  # noqa: E712 -- the world runs on
+    gap = nxt["info", "entry_gap"]
+    assert torch.isfinite(gap).any() and (gap[torch.isfinite(gap)] >= 0).all()
+
+
+def test_same_seed_same_trajectories():
+    def run(seed):
+        env = envs.make("roundabout", num_envs=2, seed=seed, density=0.4)
+        return env.rollout(80, IDMPolicy(env), break_when_any_done=False)
+
+    a, b, c = run(11), run(11), run(12)
+    assert torch.equal(a["next", "car", "observation"], b["next", "car", "observation"])
+    assert not torch.equal(a["next", "car", "observation"], c["next", "car", "observation"])
+    env = envs.make("roundabout", num_envs=2, seed=0, density=0.4)
+    env.set_seed(11)
+    d = env.rollout(80, IDMPolicy(env), break_when_any_done=False)
+    assert torch.equal(a["next", "car", "observation"], d["next", "car", "observation"])
+
+
+def test_random_actions_with_a_collector():
+    from torchrl.collectors import Collector
+
+    env = envs.make("roundabout", num_envs=4, seed=0)
+    collector = Collector(env, None, frames_per_batch=40, total_frames=80)
+    batches = [b for b in collector]
+    collector.shutdown()
+    assert len(batches) == 2
+    assert batches[0]["next", "car", "reward"].shape[-2:] == (8, 1)
+
+
+def test_background_traffic_is_driven_by_idm_and_not_exposed():
+    env = envs.make("roundabout", num_envs=4, typologies={"car": 3}, background={"car": 5},
+                    seed=2, density=0.6)
+    assert env.action_spec["car", "action"].shape == (4, 3)
+    env.rollout(200, IDMPolicy(env), break_when_any_done=False)
+    w = env.world
+    assert w.N == 8
+    assert w.active[:, 3:].any()
+
+
+def test_two_typologies_become_two_groups():
+    bus = Typology("bus", VehicleParams(length=10.0, width=2.5, max_speed=10.0, cruise_speed=6.0),
+                   (-1.5, 0.0, 0.5), (230, 160, 30))
+    env = TrafficEnv(envs.traffic._cached_roundabout(3, 15.0, 40.0, 3.5, None), num_envs=2,
+                     typologies={CAR: 4, bus: 2}, seed=0)
+    assert env.groups == ["car", "bus"]
+    check_env_specs(env)
+    assert env.action_spec["bus", "action"].space.n == 3
+
+
+def test_per_agent_target_speed_changes_the_speed_term():
+    env = envs.make("roundabout", num_envs=2, seed=4)
+    td = env.reset()
+    td.set(("car", "action"), torch.ones(2, 8, dtype=torch.long))
+    td.set(("car", "target_speed"), torch.full((2, 8), 5.0))
+    out = env.step(td.clone())["next", "car"]
+    m = out["mask"]
+    v = out["info", "speed"][m]
+    expected = -((v - 5.0).abs() / 5.0).clamp_max(1.0)
+    torch.testing.assert_close(out["reward_terms", "speed"][m], expected)
+
+
+def test_world_horizon_truncates_the_root():
+    env = envs.make("roundabout", num_envs=2, seed=0, max_steps=5)
+    td = env.rollout(5, break_when_any_done=False)
+    assert td["next", "truncated"][:, -1].all() and not td["next", "truncated"][:, :-1].any()
+    m = td["next", "car", "mask"][:, -1]
+    assert td["next", "car", "truncated"][:, -1][m].all()
+    # stepping on restarts the worlds: a fresh population, no done left over
+    env = envs.make("roundabout", num_envs=2, seed=0, max_steps=3)
+    td = env.reset()
+    for _ in range(3):
+        _, td = env.step_and_maybe_reset(env.rand_action(td))
+    assert not td["done"].any() and not td["car", "done"].any()
+    assert (env.world.steps == 0).all() and td["car", "is_init"].any()
+
+
+@pytest.mark.parametrize(
+    ("call", "exc", "match"),
+    [
+        (lambda: envs.make("nowhere"), plugins.UnknownPluginError, "nowhere.*roundabout"),
+        (lambda: make_roundabout(typologies={"tram": 2}), ValueError, "typology 'tram'.*car"),
+        (lambda: make_roundabout(obs_mode="lidar"), ValueError, "obs_mode 'lidar'.*features"),
+        (lambda: make_roundabout(action_mode="jerk"), ValueError, "action_mode 'jerk'"),
+        (lambda: make_roundabout(radius=0), ValueError, "radius must be > 0"),
+        (lambda: make_roundabout(arms=1), ValueError, "arms must be an integer >= 2, got 1"),
+        (lambda: make_roundabout(typologies={"car": 400}), ValueError, "400 vehicle slots"),
+        (lambda: make_roundabout(typologies={"car": 0}), ValueError, "must be an integer >= 1"),
+        (lambda: make_roundabout(actions=(-20.0, 0.0)), ValueError, "outside the vehicle limits"),
+        (lambda: make_roundabout(reward_weights={"fun": 1.0}), ValueError, "unknown reward term"),
+        (lambda: make_roundabout(num_envs=0), ValueError, "num_envs"),
+    ],
+)
+def test_bad_input_fails_with_a_clear_message(call, exc, match):
+    with pytest.raises(exc, match=match):
+        call()
+
+
+def test_custom_action_set():
+    env = make_roundabout(num_envs=2, actions=(-3.0, -1.0, 0.0, 0.5, 1.5), seed=0)
+    assert env.action_spec["car", "action"].space.n == 5
+    check_env_specs(env)
