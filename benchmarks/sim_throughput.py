@@ -23,7 +23,11 @@ features (run A)    2,509        126,654      470,731
 features (run B)    3,986        135,779      379,136
 raster (run A)      2,637        16,997       24,177
 raster (run B)      1,551        14,595       32,590
+features (run C)    3,171        122,217      401,490
+raster (run C)      1,886        16,000       (skipped)
 ==================  ===========  ===========  ===========
+
+(run C: final code, ``--quick``, load average 6.8.)
 
 * The bare env step at 1024 envs x 8 cars, timed alone in the same conditions: 13.9 ms, i.e.
   about 590k agent-steps/s; the end-to-end loop above also pays the random-action sampling.

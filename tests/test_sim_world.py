@@ -275,4 +275,4 @@ def test_discrete_idm_picks_the_largest_action_within_the_tolerance():
     accel = torch.tensor([[-5.0, -1.0, -0.1, 0.3, 0.9, 3.0]])
     idx = discretise(accel, values, tolerance=0.25)
     assert idx.tolist() == [[0, 0, 1, 1, 2, 2]]
-    assert (values[idx] <= accel + 0.25).all() | (idx == 0).all()
+    assert ((values[idx] <= accel + 0.25) | (idx == 0)).all()

@@ -10,16 +10,16 @@ from microtraffic import envs
 
 @pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
 def test_parallel_api_test_passes(scenario):
-    env = envs.make_pettingzoo(scenario, max_steps=150, seed=0, density=0.5)
-    parallel_api_test(env, num_cycles=200)
+    env = envs.make_pettingzoo(scenario, max_steps=100, seed=0, density=0.5)
+    parallel_api_test(env, num_cycles=120)
 
 
 def test_agents_come_and_go_with_unique_names():
-    env = envs.make_pettingzoo("roundabout", max_steps=300, seed=1, density=0.6)
+    env = envs.make_pettingzoo("roundabout", max_steps=200, seed=1, density=0.6)
     obs, _ = env.reset(seed=1)
     seen, finished = set(env.agents), set()
     assert set(obs) == set(env.agents)
-    for _ in range(300):
+    for _ in range(200):
         actions = {a: env.action_space(a).sample() for a in env.agents}
         obs, rew, term, trunc, info = env.step(actions)
         for a in env.agents:

@@ -11,7 +11,7 @@ parameters.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from tensordict import TensorDictBase
@@ -153,13 +153,24 @@ class IDMPolicy(TensorDictModuleBase):
         self.in_keys = []
         self.out_keys = [(g, "action") for g in env.groups]
 
+    def _group_params(self, values: Tensor) -> IDMParams:
+        """Plan braking within what the action set can deliver (e.g. a bus braking at most
+        1.5 m/s^2 must plan gentler stops than the model's default)."""
+        strongest = -float(values.min())
+        if 0 < strongest < self.params.comfort_brake:
+            return replace(self.params, comfort_brake=0.8 * strongest)
+        return self.params
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         env, w = self.env, self.env.world
-        accel = idm_accel(w.interaction, w.v, w.target_speed, w.length, self.params)
+        cache: dict[IDMParams, Tensor] = {}
         for g in env.groups:
             sl = env.group_slices[g]
             values = env.action_values[g]
-            a = accel[:, sl]
+            params = self._group_params(values)
+            if params not in cache:
+                cache[params] = idm_accel(w.interaction, w.v, w.target_speed, w.length, params)
+            a = cache[params][:, sl]
             if env.action_mode == "discrete":
                 act = discretise(a, values, self.tolerance)
             else:

@@ -30,14 +30,18 @@ def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0)
     """Feature observation ``[E, N, 8 + 5 k]`` (zeros for empty slots)."""
     it = world.interaction
     E, N = world.E, world.N
-    # next conflict point ahead on the own route, with any vehicle (alive) that shares it
+    # next conflict point ahead on the own route (static: from the route's own table)
+    cpos, cyield = world.net.route_conflicts()
+    d_route = cpos[world.route] - world.s[..., None]  # [E, N, M]
+    ahead_r = d_route > -0.5
+    d_route = torch.where(ahead_r, d_route, torch.inf)
+    d_next, m_next = d_route.min(-1)
+    yield_next = torch.gather(cyield[world.route], -1, m_next[..., None])[..., 0]
+    yield_next &= torch.isfinite(d_next)
+    # per other vehicle j, the nearest shared conflict point ahead
     ahead = it.valid & (it.d_point > -0.5)
     d_pt = torch.where(ahead, it.d_point, torch.inf)
-    d_next = d_pt.amin((-1, -2))
-    d_next_k = d_pt.amin(-1)  # [E, N, N] nearest conflict with j
-    # does the ego yield at its nearest conflict?
-    is_next = ahead & (d_pt <= d_next[:, :, None, None] + 1e-3)
-    yield_next = (is_next & it.yields).any(-1).any(-1)
+    d_next_k = d_pt[..., 0] if d_pt.shape[-1] == 1 else d_pt.amin(-1)  # [E, N, N]
     own = [
         world.v / v_ref,
         world.accel / 3.0,

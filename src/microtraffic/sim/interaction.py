@@ -67,11 +67,10 @@ def interact(
     other = alive[:, None, :] & alive[:, :, None]
     other &= ~torch.eye(N, dtype=torch.bool, device=route.device)
 
-    # --- leader through the route map: front, centre and rear of j expressed on i's route
+    # --- leader through the route map: front and rear of j expressed on i's route
     # (the rear matters just after a diverge, when j's front has left i's route already)
     smap = net.smap.reshape(-1)
     base = pair * S
-    ahead_any = torch.zeros_like(other)
     gap = torch.full(pair.shape, torch.inf, device=route.device)
     si_ = s[:, :, None]
     for frac in (1.0, 0.0):
@@ -81,7 +80,6 @@ def interact(
         ok = other & (on_i > si_)  # NaN compares False
         g = on_i - (length_e * frac)[:, None, :] - si_
         gap = torch.where(ok, torch.minimum(gap, g), gap)
-        ahead_any |= ok
     leader_gap, leader = gap.min(-1)
     leader_speed = torch.gather(v, 1, leader)
     leader = torch.where(torch.isinf(leader_gap), torch.arange(N, device=route.device), leader)

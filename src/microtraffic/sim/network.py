@@ -206,6 +206,30 @@ class Network:
             self.extras["conflict_pack"] = pack
         return pack
 
+    def route_conflicts(self) -> tuple[Tensor, Tensor]:
+        """Per route, the sorted arc positions of its conflict points ``[R, M]`` (padded with
+        inf) and whether the route gives way there ``[R, M]``."""
+        cached = self.extras.get("route_conflicts")
+        if cached is not None and cached[0].device == self.c_in.device:
+            return cached
+        R = self.num_routes
+        rows: list[list[tuple[float, bool]]] = []
+        for a in range(R):
+            pts: dict[float, bool] = {}
+            for b, k in self.c_valid[a].nonzero().tolist():
+                key = round(float(self.c_point[a, b, k]), 2)
+                pts[key] = pts.get(key, False) or bool(self.c_yield[a, b, k])
+            rows.append(sorted(pts.items()))
+        M = max([len(r) for r in rows], default=0) or 1
+        pos = torch.full((R, M), math.inf)
+        yl = torch.zeros(R, M, dtype=torch.bool)
+        for a, r in enumerate(rows):
+            for m, (p, y) in enumerate(r):
+                pos[a, m], yl[a, m] = p, y
+        cached = (pos.to(self.c_in.device), yl.to(self.c_in.device))
+        self.extras["route_conflicts"] = cached
+        return cached
+
     def yield_lines(self) -> list[tuple[int, float]]:
         """``(route, arc position)`` of the first give-way line of every route that has one
         (the junction entrance; lines inside a junction are not drawn)."""

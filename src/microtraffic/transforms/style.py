@@ -40,13 +40,15 @@ DEFAULT_RANGES: dict[str, tuple[float, float]] = {
     "aggressiveness": (0.0, 1.0),
     "target_speed": (4.5, 8.5),
 }
+# Chosen on the roundabout: a stronger speed weight (0.05) or yield weight (0.3) made drivers
+# crash more often (about 24 % against about 12-20 % after the same training).
 DEFAULT_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
-    "danger": 0.3,
-    "yield_violation": 0.3,
+    "danger": 0.2,
+    "yield_violation": 0.1,
     "indecision": 0.01,
-    "speed": 0.05,
+    "speed": 0.02,
 }
 
 
