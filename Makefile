@@ -21,6 +21,7 @@ install: venv
 
 install-test: venv
 	$(PIP) install -q -c constraints.txt -e ".[test,bench]"
+	$(PIP) install -q -c constraints.txt --no-deps -e plugins/microtraffic-heavy-vehicles
 
 # The main job: roundabout drivers with driving styles (features mode, 2 workers, a few
 # minutes), then a style sweep against the IDM baseline, written to $(DEMO)/report.
@@ -39,10 +40,10 @@ pretrained: install
 		'src/microtraffic/pretrained/roundabout_features.pt')"
 
 lint: install-test
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks plugins tutorials
 
 test: install-test lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q tests plugins/microtraffic-heavy-vehicles/tests
 
 bench: install-test
 	$(BIN)/python benchmarks/a3c_cartpole.py

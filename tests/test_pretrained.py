@@ -37,4 +37,4 @@ def test_cli_evaluates_the_pretrained_model(capsys):
     assert "positive_ratio" in capsys.readouterr().out
 
 
-POSITIVE = 0.6  # the shipped model measured 0.76 (docs/pretrained.md)
+POSITIVE = 0.6  # the shipped model measured 0.82 (docs/pretrained.md)

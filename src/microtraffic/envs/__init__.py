@@ -34,14 +34,15 @@ def make_with_transforms(
     Everything is plain data (names and kwargs), so a ``functools.partial`` of this function is
     a picklable env factory for A3C workers and can be stored in a checkpoint.
     """
-    from torchrl.envs import TransformedEnv
+    from torchrl.envs import Compose, TransformedEnv
 
     from microtraffic import transforms as registry
 
     env = make(name, **kwargs)
-    for tname, tkwargs in transforms or ():
-        env = TransformedEnv(env, registry.make(tname, **dict(tkwargs)))
-    return env
+    if not transforms:
+        return env
+    built = [registry.make(tname, **dict(tkwargs)) for tname, tkwargs in transforms]
+    return TransformedEnv(env, built[0] if len(built) == 1 else Compose(*built))
 
 
 def available() -> list[str]:

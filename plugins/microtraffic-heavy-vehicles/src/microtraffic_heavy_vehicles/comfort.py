@@ -1,0 +1,203 @@
+"""Comfort conditioning: a per-vehicle dislike of harsh acceleration, drawn when it spawns.
+
+Heavy vehicles (and their loads) suffer from harsh acceleration and braking. This transform
+gives each vehicle a comfort weight ``w`` when it spawns (``is_init``), keeps it for the
+vehicle's whole life, shows it to the policy and subtracts a comfort penalty from its reward:
+
+    a        = (v_next - v) / dt                        realised acceleration in the step (m/s^2)
+    penalty  = w * min((a / accel_scale)^2, 1)          0 for a slot that held no vehicle
+    reward  <- reward - penalty
+
+``w`` is drawn uniformly in ``weight_range`` (default ``(0, 0.05)``: at most five speed-term
+steps' worth per step, small next to the goal's +1); ``fixed=`` pins it for evaluation. The
+realised acceleration is used, not the commanded one, so braking at a standstill costs nothing.
+
+The observation gains one column, ``w / weight_range[1]`` (0 for an empty slot, in [0, 1]
+otherwise), and ``(group, "comfort_weight")`` ``[E, n, 1]`` holds the raw weight.
+
+It adds to ``(group, "reward")``; the built-in ``style`` transform *recomputes* the reward from
+the reward terms, so put ``comfort`` after ``style`` when using both:
+``make_with_transforms("roundabout", [("style", {}), ("comfort", {})])``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Transform
+
+__all__ = ["ComfortTransform", "make_comfort"]
+
+
+class ComfortTransform(Transform):
+    """Per-vehicle comfort weight drawn at spawn, shown to the policy, priced in the reward.
+
+    Args:
+        groups: agent groups to condition (default: every group with ``(group, "info",
+            "speed")`` and ``(group, "mask")``).
+        weight_range: ``(low, high)`` to draw the weight from uniformly; ``0 <= low < high``.
+        fixed: a weight to pin for every vehicle (evaluation); overrides ``weight_range``.
+        accel_scale: acceleration (m/s^2) whose square costs the full weight; larger ones are
+            capped there.
+        dt: the env's step (s); default: the parent env's ``dt``.
+        observation_key: the per-agent observation entry to extend.
+        seed: seed of the weight generator; ``None`` draws one from torch's global RNG at the
+            first reset (so each seeded A3C worker gets its own reproducible stream).
+    """
+
+    def __init__(
+        self,
+        groups: Sequence[str] | None = None,
+        *,
+        weight_range: Sequence[float] = (0.0, 0.05),
+        fixed: float | None = None,
+        accel_scale: float = 2.0,
+        dt: float | None = None,
+        observation_key: str = "observation",
+        seed: int | None = None,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        if len(weight_range) != 2:
+            raise ValueError(f"weight_range={weight_range!r}; expected (low, high)")
+        low, high = float(weight_range[0]), float(weight_range[1])
+        if not 0.0 <= low < high:
+            raise ValueError(
+                f"weight_range=({low}, {high}); expected 0 <= low < high "
+                "(use fixed= to pin a single value)"
+            )
+        if fixed is not None and not float(fixed) >= 0.0:
+            raise ValueError(f"fixed={fixed!r}; expected a weight >= 0")
+        if not accel_scale > 0:
+            raise ValueError(f"accel_scale={accel_scale!r}; expected a positive acceleration")
+        if dt is not None and not dt > 0:
+            raise ValueError(f"dt={dt!r}; expected a positive step length in seconds")
+        self.weight_range = (low, high)
+        self.fixed = None if fixed is None else float(fixed)
+        self.accel_scale = float(accel_scale)
+        self.observation_key = observation_key
+        self._dt = None if dt is None else float(dt)
+        self._groups = list(groups) if groups is not None else None
+        self._seed = seed
+        self._gen: torch.Generator | None = None
+        self._weight: dict[str, torch.Tensor] = {}  # group -> [*batch, n, 1]
+
+    # -- configuration read from the parent env ----------------------------------------
+    @property
+    def groups(self) -> list[str]:
+        if self._groups is None:
+            parent = self.parent
+            if parent is None:
+                raise RuntimeError("ComfortTransform needs groups= or a parent env to find them")
+            spec = parent.base_env.full_observation_spec
+            self._groups = [
+                g for g in spec.keys()
+                if isinstance(spec[g], Composite) and "mask" in spec[g].keys()
+                and "info" in spec[g].keys() and "speed" in spec[g, "info"].keys()
+            ]
+            if not self._groups:
+                raise ValueError(
+                    "the env has no group with (group, 'info', 'speed') and (group, 'mask')")
+        return self._groups
+
+    @property
+    def dt(self) -> float:
+        if self._dt is None:
+            parent = self.parent
+            dt = getattr(parent.base_env, "dt", None) if parent is not None else None
+            if not isinstance(dt, (int, float)) or not dt > 0:
+                raise ValueError("ComfortTransform needs dt= (the env has no positive .dt)")
+            self._dt = float(dt)
+        return self._dt
+
+    # -- sampling ----------------------------------------------------------------------
+    def _generator(self) -> torch.Generator:
+        if self._gen is None:
+            seed = self._seed if self._seed is not None else int(torch.randint(2**62, ()).item())
+            self._gen = torch.Generator().manual_seed(seed)
+        return self._gen
+
+    def _sample(self, shape: torch.Size, device: torch.device | str) -> torch.Tensor:
+        if self.fixed is not None:
+            return torch.full((*shape, 1), self.fixed, device=device)
+        low, high = self.weight_range
+        draw = low + (high - low) * torch.rand((*shape, 1), generator=self._generator())
+        return draw.to(device)
+
+    def _refresh(self, td: TensorDictBase, group: str, lanes: torch.Tensor | None) -> None:
+        """Draw a new weight for the slots where a vehicle has just spawned."""
+        is_init = td.get((group, "is_init"))
+        if lanes is not None:  # only the lanes being reset
+            is_init = is_init & lanes.reshape(*td.batch_size, *([1] * (is_init.ndim - td.ndim)))
+        old = self._weight.get(group)
+        if old is None or old.shape != is_init.shape:
+            old = self._sample(is_init.shape[:-1], is_init.device)
+        self._weight[group] = torch.where(
+            is_init, self._sample(is_init.shape[:-1], is_init.device), old)
+
+    def _write(self, td: TensorDictBase, group: str) -> None:
+        weight = self._weight[group]
+        mask = td.get((group, "mask"))[..., None]
+        shown = torch.where(mask, weight / self.weight_range[1], torch.zeros_like(weight))
+        obs = td.get((group, self.observation_key))
+        td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
+        td.set((group, "comfort_weight"), weight.clone())
+
+    def penalty(self, td: TensorDictBase, next_td: TensorDictBase, group: str) -> torch.Tensor:
+        """The documented comfort penalty ``[E, n, 1]`` of ``group`` for the step td -> next_td
+        (with the weights of the vehicles that acted in it)."""
+        acted = td.get((group, "mask"))[..., None]
+        v0 = td.get((group, "info", "speed"))
+        v1 = next_td.get((group, "info", "speed"))
+        accel = (v1 - v0) / self.dt
+        cost = self._weight[group] * ((accel / self.accel_scale) ** 2).clamp(max=1.0)
+        return torch.where(acted, cost, torch.zeros_like(cost))
+
+    # -- Transform hooks ---------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+               ) -> TensorDictBase:
+        lanes = None if tensordict is None else tensordict.get("_reset", None)
+        for group in self.groups:
+            if lanes is None or group not in self._weight:
+                shape = tensordict_reset.get((group, "mask")).shape
+                self._weight[group] = self._sample(shape, tensordict_reset.device or "cpu")
+            else:
+                self._refresh(tensordict_reset, group, lanes)
+            self._write(tensordict_reset, group)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+              ) -> TensorDictBase:
+        for group in self.groups:
+            # the penalty of this step belongs to the vehicle that acted, with its old weight
+            reward = next_tensordict.get((group, "reward"))
+            cost = self.penalty(tensordict, next_tensordict, group)
+            next_tensordict.set((group, "reward"), reward - cost.to(reward.dtype))
+            self._refresh(next_tensordict, group, None)
+            self._write(next_tensordict, group)
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("ComfortTransform keeps per-vehicle state: use it in a TransformedEnv")
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for group in self.groups:
+            obs = observation_spec[group, self.observation_key]
+            observation_spec[group, self.observation_key] = Unbounded(
+                (*obs.shape[:-1], obs.shape[-1] + 1), dtype=obs.dtype, device=obs.device)
+            g = observation_spec[group]
+            observation_spec[group, "comfort_weight"] = Unbounded(
+                (*g.shape, 1), device=obs.device)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(groups={self._groups}, weight_range={self.weight_range}, "
+                f"fixed={self.fixed}, accel_scale={self.accel_scale})")
+
+
+def make_comfort(**kwargs: Any) -> ComfortTransform:
+    """Entry point of the ``comfort`` transform plugin."""
+    return ComfortTransform(**kwargs)
