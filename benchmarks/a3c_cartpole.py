@@ -13,6 +13,25 @@ printed. Methods:
 
 Usage: ``python benchmarks/a3c_cartpole.py [--seeds 0 1 2] [--max-seconds 240]``.
 
+Measured on the development VM (2 vCPUs, Linux 6.18, torch 2.13.0 CPU, nothing else running),
+seeds 0-2, medians:
+
+==============  =========  =========  ==========
+method          seconds    frames     frames/s
+==============  =========  =========  ==========
+a3c-1           40.6       127,360    3,138
+a3c-2           50.4       347,560    6,152
+torchrl-a2c     19.5       67,760     3,376
+sb3-a2c         13.9       104,936    7,421
+==============  =========  =========  ==========
+
+Ratios: a3c-2 / sb3-a2c time 3.63 (target <= 1.0: missed); a3c-2 / a3c-1 frames/s 1.96
+(target >= 1.6: met). Two workers double the throughput, but in this run they needed about
+2.7x the frames of one worker to reach the "solved" bar on training returns (347k vs 127k;
+per seed 105k/348k/376k against 32k/127k/175k), so the wall clock does not improve. What to
+try next: a smaller learning rate per worker, more lanes per worker (the per-step cost barely
+grows with lanes), and measuring the spread over more seeds.
+
 Profile of one worker's segment (8 lanes x 5 steps = 40 frames, 1 thread, this machine):
 collection about 8 ms (TorchRL ``Collector``: policy forward about 0.9 ms a step, of which the
 ``ProbabilisticActor`` plumbing is most; ``GymWrapper`` step about 0.9 ms; partial reset about

@@ -7,12 +7,13 @@ one for bounded continuous actions. It is the picklable ``nets_factory`` the CLI
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Bounded, Categorical, Composite, OneHot
+from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import OneHotCategorical
@@ -38,6 +39,42 @@ def _activation(name: str) -> type[nn.Module]:
         ) from None
 
 
+def _actor(make_body: Callable[[int], nn.Module], obs_key: NestedKey, action_key: NestedKey,
+           action_spec: TensorSpec, batch_dims: int, prefix: tuple[str, ...] = ()
+           ) -> ProbabilisticActor:
+    """A TorchRL ``ProbabilisticActor`` over ``make_body(n_outputs)``: categorical logits for
+    discrete actions, a tanh-normal ``(loc, scale)`` for bounded continuous ones (its bounds
+    without the env's batch dims, so they broadcast over a ``[batch, time]`` segment)."""
+    key = lambda name: (*prefix, name) if prefix else name  # noqa: E731
+    if isinstance(action_spec, (Categorical, OneHot)):
+        return ProbabilisticActor(
+            TensorDictModule(make_body(action_spec.space.n), in_keys=[obs_key],
+                             out_keys=[key("logits")]),
+            in_keys={"logits": key("logits")},
+            out_keys=[action_key],
+            spec=action_spec,
+            distribution_class=OneHotCategorical if isinstance(action_spec, OneHot)
+            else torch.distributions.Categorical,
+            return_log_prob=True,
+        )
+    if isinstance(action_spec, Bounded):
+        body = nn.Sequential(make_body(2 * action_spec.shape[-1]), NormalParamExtractor())
+        return ProbabilisticActor(
+            TensorDictModule(body, in_keys=[obs_key], out_keys=[key("loc"), key("scale")]),
+            in_keys={"loc": key("loc"), "scale": key("scale")},
+            out_keys=[action_key],
+            spec=action_spec,
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": action_spec.space.low[(0,) * batch_dims],
+                                 "high": action_spec.space.high[(0,) * batch_dims]},
+            return_log_prob=True,
+        )
+    raise TypeError(
+        f"action spec {type(action_spec).__name__} at {action_key!r} is not supported; "
+        "expected Categorical, OneHot or Bounded"
+    )
+
+
 def mlp_actor_critic(
     env: EnvBase,
     hidden: Sequence[int] = (64, 64),
@@ -53,39 +90,9 @@ def mlp_actor_critic(
         )
     act = _activation(activation)
     hidden = tuple(int(h) for h in hidden)
-    action_spec = env.full_action_spec[env.action_key]
-    if isinstance(action_spec, (Categorical, OneHot)):
-        n = action_spec.space.n
-        body = MLP(out_features=n, num_cells=hidden, activation_class=act)
-        actor = ProbabilisticActor(
-            TensorDictModule(body, in_keys=[observation_key], out_keys=["logits"]),
-            in_keys=["logits"],
-            out_keys=[env.action_key],
-            spec=action_spec,
-            distribution_class=OneHotCategorical if isinstance(action_spec, OneHot)
-            else torch.distributions.Categorical,
-            return_log_prob=True,
-        )
-    elif isinstance(action_spec, Bounded):
-        dim = action_spec.shape[-1]
-        body = nn.Sequential(
-            MLP(out_features=2 * dim, num_cells=hidden, activation_class=act),
-            NormalParamExtractor(),
-        )
-        actor = ProbabilisticActor(
-            TensorDictModule(body, in_keys=[observation_key], out_keys=["loc", "scale"]),
-            in_keys=["loc", "scale"],
-            out_keys=[env.action_key],
-            spec=action_spec,
-            distribution_class=TanhNormal,
-            distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-            return_log_prob=True,
-        )
-    else:
-        raise TypeError(
-            f"action spec {type(action_spec).__name__} is not supported by mlp_actor_critic; "
-            "expected Categorical, OneHot or Bounded"
-        )
+    actor = _actor(lambda n: MLP(out_features=n, num_cells=hidden, activation_class=act),
+                   observation_key, env.action_key, env.full_action_spec[env.action_key],
+                   len(env.batch_size))
     critic = ValueOperator(
         MLP(out_features=1, num_cells=hidden, activation_class=act), in_keys=[observation_key]
     )
@@ -140,35 +147,8 @@ def multiagent_mlp_actor_critic(
                                  centralized=False, share_params=share_params,
                                  num_cells=hidden, activation_class=act)
 
-        if isinstance(action_spec, (Categorical, OneHot)):
-            actor = ProbabilisticActor(
-                TensorDictModule(mlp(action_spec.space.n), in_keys=[obs_key],
-                                 out_keys=[(group, "logits")]),
-                in_keys={"logits": (group, "logits")},
-                out_keys=[action_key],
-                spec=action_spec,
-                distribution_class=OneHotCategorical if isinstance(action_spec, OneHot)
-                else torch.distributions.Categorical,
-                return_log_prob=True,
-            )
-        elif isinstance(action_spec, Bounded):
-            dim = action_spec.shape[-1]
-            actor = ProbabilisticActor(
-                TensorDictModule(nn.Sequential(mlp(2 * dim), NormalParamExtractor()),
-                                 in_keys=[obs_key], out_keys=[(group, "loc"), (group, "scale")]),
-                in_keys={"loc": (group, "loc"), "scale": (group, "scale")},
-                out_keys=[action_key],
-                spec=action_spec,
-                distribution_class=TanhNormal,
-                distribution_kwargs={"low": action_spec.space.low,
-                                     "high": action_spec.space.high},
-                return_log_prob=True,
-            )
-        else:
-            raise TypeError(
-                f"action spec {type(action_spec).__name__} of group {group!r} is not supported; "
-                "expected Categorical, OneHot or Bounded"
-            )
+        actor = _actor(mlp, obs_key, action_key, action_spec, len(env.batch_size),
+                       prefix=(group,))
         critic = TensorDictModule(mlp(1), in_keys=[obs_key], out_keys=[(group, "state_value")])
         nets[group] = (actor, critic)
     td = env.fake_tensordict()

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from microtraffic.atomic import atomic_open
 from microtraffic.eval.metrics import TrafficMetrics
 
 Sweep = list[tuple[float, dict[str, TrafficMetrics]]]
@@ -35,10 +34,8 @@ def _rows(sweep: Sweep, group: str) -> list[dict[str, Any]]:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_open(path, "w") as f:
         json.dump(data, f, indent=2, allow_nan=True)
-    os.replace(tmp, path)
 
 
 def summary_table(results: Mapping[str, Mapping[str, Sweep]], group: str) -> str:
