@@ -42,6 +42,11 @@ raster (run C)      1,886        16,000       (skipped)
   features 3.2-6.2x faster at each size; ``road_traffic``: 66-135 / 871-1,142 agent-steps/s
   (18-156x), too slow to run at 1024 envs here.
 
+A later ``--quick --threads 1`` run with the machine otherwise idle (load 1.0): features 3,620 /
+111,673 / 482,249 agent-steps/s at 1 / 64 / 1024 envs; raster 2,523 / 6,980 at 1 / 64 envs
+(default allocator); highway-env 133.6 vehicle-steps/s, so features@1024 is 3,610x; VMAS
+navigation 490 / 29,501 / 128,885 (microtraffic 7.4x / 3.8x / 3.7x); road_traffic 157 / 946.
+
 Against the targets: highway-env >= 1000x is met; features >= 500k at 1024 envs was reached by
 the bare step timing (590k) but not by the end-to-end loop under contention (379-471k); raster
 >= 30k was reached only with ``tune_allocator()`` (24-53k), not with the default allocator.

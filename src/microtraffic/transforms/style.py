@@ -18,7 +18,8 @@ gains ``aggressiveness`` and ``target_speed / speed_scale``; ``(group, "style", 
 raw values ``[E, n, 1]`` for metrics. The env's own ``speed`` term (judged against its default
 cruise speed) is replaced by ``speed_vs_target``.
 
-New style dimensions arrive as new transforms, not env edits: this one only reads
+New style dimensions arrive as new transforms, not env edits (subclasses of
+:class:`~microtraffic.transforms.per_vehicle.PerVehicleTransform`): this one only reads
 ``(group, "reward_terms")``, ``(group, "info", "speed")``, ``(group, "is_init")`` and
 ``(group, "mask")``.
 """
@@ -31,7 +32,8 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import Transform
+
+from microtraffic.transforms.per_vehicle import PerVehicleTransform
 
 __all__ = ["DrivingStyle", "STYLE_KEYS", "DEFAULT_RANGES", "DEFAULT_WEIGHTS", "make_style"]
 
@@ -57,7 +59,7 @@ def _check_key(key: str, what: str) -> None:
         raise ValueError(f"unknown style key {key!r} in {what}; expected one of {list(STYLE_KEYS)}")
 
 
-class DrivingStyle(Transform):
+class DrivingStyle(PerVehicleTransform):
     """Sample a style per vehicle at spawn, show it to the policy, price it in the reward.
 
     Args:
@@ -66,9 +68,11 @@ class DrivingStyle(Transform):
         fixed: ``{style key: value}`` to pin (evaluation); overrides ``ranges``.
         weights: reward-term weights (see the module docstring); unknown names are errors.
         speed_scale: divides ``target_speed`` in the observation.
-        seed: seed of the style generator; ``None`` draws one from torch's global RNG at
-            the first reset (so each seeded A3C worker gets its own reproducible stream).
+        seed: seed of the style generator; ``None`` draws one from torch's global RNG at the
+            first reset (so each seeded A3C worker gets its own reproducible stream).
     """
+
+    group_entries = ("is_init", "mask", "reward_terms", ("info", "speed"))
 
     def __init__(
         self,
@@ -81,7 +85,7 @@ class DrivingStyle(Transform):
         observation_key: str = "observation",
         seed: int | None = None,
     ) -> None:
-        super().__init__(in_keys=[], out_keys=[])
+        super().__init__(groups, seed=seed)
         self.ranges = dict(DEFAULT_RANGES)
         for key, rng in (ranges or {}).items():
             _check_key(key, "ranges")
@@ -98,10 +102,9 @@ class DrivingStyle(Transform):
         for key, value in (fixed or {}).items():
             _check_key(key, "fixed")
             self.fixed[key] = float(value)
-        for key, (lo, _) in self.ranges.items():
-            low = self.fixed.get(key, lo)
-            if key == "target_speed" and low <= 0:
-                raise ValueError(f"target_speed must be positive, got {low}")
+        low = self.fixed.get("target_speed", self.ranges["target_speed"][0])
+        if low <= 0:
+            raise ValueError(f"target_speed must be positive, got {low}")
         self.weights = dict(DEFAULT_WEIGHTS)
         for term, w in (weights or {}).items():
             if term not in DEFAULT_WEIGHTS:
@@ -113,73 +116,33 @@ class DrivingStyle(Transform):
             raise ValueError(f"speed_scale={speed_scale!r}; expected a positive number")
         self.speed_scale = float(speed_scale)
         self.observation_key = observation_key
-        self._groups = list(groups) if groups is not None else None
-        self._seed = seed
-        self._gen: torch.Generator | None = None
-        self._style: dict[str, torch.Tensor] = {}  # group -> [*batch, n, len(STYLE_KEYS)]
 
-    # -- which groups ------------------------------------------------------------------
-    @property
-    def groups(self) -> list[str]:
-        if self._groups is None:
-            parent = self.parent
-            if parent is None:
-                raise RuntimeError("DrivingStyle needs groups= or a parent env to find them")
-            spec = parent.base_env.full_observation_spec
-            self._groups = [g for g in spec.keys()
-                            if isinstance(spec[g], Composite) and "reward_terms" in spec[g].keys()]
-            if not self._groups:
-                raise ValueError("the env has no group with (group, 'reward_terms') to condition")
-        return self._groups
-
-    # -- sampling ----------------------------------------------------------------------
-    def _generator(self) -> torch.Generator:
-        if self._gen is None:
-            seed = self._seed
-            if seed is None:
-                seed = int(torch.randint(2**62, ()).item())
-            self._gen = torch.Generator().manual_seed(seed)
-        return self._gen
-
-    def _sample(self, shape: torch.Size, device: torch.device) -> torch.Tensor:
+    def sample(self, shape: torch.Size, generator: torch.Generator) -> torch.Tensor:
         cols = []
         for key in STYLE_KEYS:
             if key in self.fixed:
-                col = torch.full(shape, self.fixed[key])
+                cols.append(torch.full(shape, self.fixed[key]))
             else:
                 lo, hi = self.ranges[key]
-                col = lo + (hi - lo) * torch.rand(shape, generator=self._generator())
-            cols.append(col)
-        return torch.stack(cols, -1).to(device)
+                cols.append(lo + (hi - lo) * torch.rand(shape, generator=generator))
+        return torch.stack(cols, -1)
 
-    def _refresh(self, td: TensorDictBase, group: str, where: torch.Tensor | None) -> None:
-        """Draw a new style for the slots where a vehicle has just spawned."""
-        is_init = td.get((group, "is_init")).squeeze(-1)
-        if where is not None:  # only the lanes being reset
-            is_init = is_init & where.reshape(*td.batch_size, *([1] * (is_init.ndim - td.ndim)))
-        old = self._style.get(group)
-        if old is None or old.shape[:-1] != is_init.shape:
-            old = self._sample(is_init.shape, is_init.device)
-        new = self._sample(is_init.shape, is_init.device)
-        self._style[group] = torch.where(is_init[..., None], new, old)
-
-    def _write(self, td: TensorDictBase, group: str) -> None:
-        style = self._style[group]
+    def write(self, td: TensorDictBase, group: str, values: torch.Tensor) -> None:
         mask = td.get((group, "mask"))[..., None]
-        shown = torch.stack([style[..., 0], style[..., 1] / self.speed_scale], -1)
+        shown = torch.stack([values[..., 0], values[..., 1] / self.speed_scale], -1)
         shown = torch.where(mask, shown, torch.zeros_like(shown))
         obs = td.get((group, self.observation_key))
         td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
         for i, key in enumerate(STYLE_KEYS):
-            td.set((group, "style", key), style[..., i : i + 1].clone())
+            td.set((group, "style", key), values[..., i : i + 1].clone())
 
-    def reward(self, td: TensorDictBase, group: str) -> torch.Tensor:
-        """The documented style-weighted reward of ``group`` for a step's output ``td``."""
-        terms = td.get((group, "reward_terms"))
-        style = self._style[group]
-        aggr, target = style[..., 0:1], style[..., 1:2]
-        speed = td.get((group, "info", "speed"))
-        valid = td.get((group, "mask"))[..., None]
+    def reward(self, td: TensorDictBase, next_td: TensorDictBase, group: str,
+               values: torch.Tensor) -> torch.Tensor:
+        """The documented style-weighted reward of ``group`` for a step's output ``next_td``."""
+        terms = next_td.get((group, "reward_terms"))
+        aggr, target = values[..., 0:1], values[..., 1:2]
+        speed = next_td.get((group, "info", "speed"))
+        valid = next_td.get((group, "mask"))[..., None]
         speed_vs_target = -((speed - target).abs() / target).clamp(max=1.0)
         speed_vs_target = torch.where(valid, speed_vs_target, torch.zeros_like(speed))
         w = self.weights
@@ -187,32 +150,6 @@ class DrivingStyle(Transform):
                 + (1.0 - aggr) * (w["danger"] * terms["danger"]
                                   + w["yield_violation"] * terms["yield_violation"])
                 + w["indecision"] * terms["indecision"] + w["speed"] * speed_vs_target)
-
-    # -- Transform hooks ---------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
-        lanes = None if tensordict is None else tensordict.get("_reset", None)
-        for group in self.groups:
-            if lanes is None or group not in self._style:
-                # a fresh world: every vehicle in it is new
-                shape = tensordict_reset.get((group, "mask")).shape
-                self._style[group] = self._sample(shape, tensordict_reset.device or "cpu")
-            else:
-                self._refresh(tensordict_reset, group, lanes)
-            self._write(tensordict_reset, group)
-        return tensordict_reset
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
-              ) -> TensorDictBase:
-        for group in self.groups:
-            # the reward of this step belongs to the vehicle that acted, with its old style
-            next_tensordict.set((group, "reward"), self.reward(next_tensordict, group))
-            self._refresh(next_tensordict, group, None)
-            self._write(next_tensordict, group)
-        return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise RuntimeError("DrivingStyle keeps per-vehicle state: use it inside a TransformedEnv")
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for group in self.groups:

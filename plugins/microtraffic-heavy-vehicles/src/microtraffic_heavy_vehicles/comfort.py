@@ -28,13 +28,17 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import Transform
+
+from microtraffic.transforms.per_vehicle import PerVehicleTransform
 
 __all__ = ["ComfortTransform", "make_comfort"]
 
 
-class ComfortTransform(Transform):
+class ComfortTransform(PerVehicleTransform):
     """Per-vehicle comfort weight drawn at spawn, shown to the policy, priced in the reward.
+
+    Built on the core's :class:`~microtraffic.transforms.per_vehicle.PerVehicleTransform`,
+    which keeps the weight from a vehicle's spawn to its end.
 
     Args:
         groups: agent groups to condition (default: every group with ``(group, "info",
@@ -49,6 +53,8 @@ class ComfortTransform(Transform):
             first reset (so each seeded A3C worker gets its own reproducible stream).
     """
 
+    group_entries = ("is_init", "mask", ("info", "speed"))
+
     def __init__(
         self,
         groups: Sequence[str] | None = None,
@@ -60,7 +66,7 @@ class ComfortTransform(Transform):
         observation_key: str = "observation",
         seed: int | None = None,
     ) -> None:
-        super().__init__(in_keys=[], out_keys=[])
+        super().__init__(groups, seed=seed)
         if len(weight_range) != 2:
             raise ValueError(f"weight_range={weight_range!r}; expected (low, high)")
         low, high = float(weight_range[0]), float(weight_range[1])
@@ -80,28 +86,6 @@ class ComfortTransform(Transform):
         self.accel_scale = float(accel_scale)
         self.observation_key = observation_key
         self._dt = None if dt is None else float(dt)
-        self._groups = list(groups) if groups is not None else None
-        self._seed = seed
-        self._gen: torch.Generator | None = None
-        self._weight: dict[str, torch.Tensor] = {}  # group -> [*batch, n, 1]
-
-    # -- configuration read from the parent env ----------------------------------------
-    @property
-    def groups(self) -> list[str]:
-        if self._groups is None:
-            parent = self.parent
-            if parent is None:
-                raise RuntimeError("ComfortTransform needs groups= or a parent env to find them")
-            spec = parent.base_env.full_observation_spec
-            self._groups = [
-                g for g in spec.keys()
-                if isinstance(spec[g], Composite) and "mask" in spec[g].keys()
-                and "info" in spec[g].keys() and "speed" in spec[g, "info"].keys()
-            ]
-            if not self._groups:
-                raise ValueError(
-                    "the env has no group with (group, 'info', 'speed') and (group, 'mask')")
-        return self._groups
 
     @property
     def dt(self) -> float:
@@ -113,38 +97,18 @@ class ComfortTransform(Transform):
             self._dt = float(dt)
         return self._dt
 
-    # -- sampling ----------------------------------------------------------------------
-    def _generator(self) -> torch.Generator:
-        if self._gen is None:
-            seed = self._seed if self._seed is not None else int(torch.randint(2**62, ()).item())
-            self._gen = torch.Generator().manual_seed(seed)
-        return self._gen
-
-    def _sample(self, shape: torch.Size, device: torch.device | str) -> torch.Tensor:
+    def sample(self, shape: torch.Size, generator: torch.Generator) -> torch.Tensor:
         if self.fixed is not None:
-            return torch.full((*shape, 1), self.fixed, device=device)
+            return torch.full((*shape, 1), self.fixed)
         low, high = self.weight_range
-        draw = low + (high - low) * torch.rand((*shape, 1), generator=self._generator())
-        return draw.to(device)
+        return low + (high - low) * torch.rand((*shape, 1), generator=generator)
 
-    def _refresh(self, td: TensorDictBase, group: str, lanes: torch.Tensor | None) -> None:
-        """Draw a new weight for the slots where a vehicle has just spawned."""
-        is_init = td.get((group, "is_init"))
-        if lanes is not None:  # only the lanes being reset
-            is_init = is_init & lanes.reshape(*td.batch_size, *([1] * (is_init.ndim - td.ndim)))
-        old = self._weight.get(group)
-        if old is None or old.shape != is_init.shape:
-            old = self._sample(is_init.shape[:-1], is_init.device)
-        self._weight[group] = torch.where(
-            is_init, self._sample(is_init.shape[:-1], is_init.device), old)
-
-    def _write(self, td: TensorDictBase, group: str) -> None:
-        weight = self._weight[group]
+    def write(self, td: TensorDictBase, group: str, values: torch.Tensor) -> None:
         mask = td.get((group, "mask"))[..., None]
-        shown = torch.where(mask, weight / self.weight_range[1], torch.zeros_like(weight))
+        shown = torch.where(mask, values / self.weight_range[1], torch.zeros_like(values))
         obs = td.get((group, self.observation_key))
         td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
-        td.set((group, "comfort_weight"), weight.clone())
+        td.set((group, "comfort_weight"), values.clone())
 
     def penalty(self, td: TensorDictBase, next_td: TensorDictBase, group: str) -> torch.Tensor:
         """The documented comfort penalty ``[E, n, 1]`` of ``group`` for the step td -> next_td
@@ -153,35 +117,13 @@ class ComfortTransform(Transform):
         v0 = td.get((group, "info", "speed"))
         v1 = next_td.get((group, "info", "speed"))
         accel = (v1 - v0) / self.dt
-        cost = self._weight[group] * ((accel / self.accel_scale) ** 2).clamp(max=1.0)
+        cost = self.values(group) * ((accel / self.accel_scale) ** 2).clamp(max=1.0)
         return torch.where(acted, cost, torch.zeros_like(cost))
 
-    # -- Transform hooks ---------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
-        lanes = None if tensordict is None else tensordict.get("_reset", None)
-        for group in self.groups:
-            if lanes is None or group not in self._weight:
-                shape = tensordict_reset.get((group, "mask")).shape
-                self._weight[group] = self._sample(shape, tensordict_reset.device or "cpu")
-            else:
-                self._refresh(tensordict_reset, group, lanes)
-            self._write(tensordict_reset, group)
-        return tensordict_reset
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
-              ) -> TensorDictBase:
-        for group in self.groups:
-            # the penalty of this step belongs to the vehicle that acted, with its old weight
-            reward = next_tensordict.get((group, "reward"))
-            cost = self.penalty(tensordict, next_tensordict, group)
-            next_tensordict.set((group, "reward"), reward - cost.to(reward.dtype))
-            self._refresh(next_tensordict, group, None)
-            self._write(next_tensordict, group)
-        return next_tensordict
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        raise RuntimeError("ComfortTransform keeps per-vehicle state: use it in a TransformedEnv")
+    def reward(self, td: TensorDictBase, next_td: TensorDictBase, group: str,
+               values: torch.Tensor) -> torch.Tensor:
+        reward = next_td.get((group, "reward"))
+        return reward - self.penalty(td, next_td, group).to(reward.dtype)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for group in self.groups:
