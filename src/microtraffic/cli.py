@@ -215,7 +215,8 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
             results[key]["idm"] = style_sweep(spec, None, key, values, steps=args.steps,
                                               num_envs=num_envs, seed=args.seed, idm=True)
     out = args.report or Path(args.checkpoint).parent / "report"
-    write_report(out, results, group=group, meta={"checkpoint": str(args.checkpoint),
+    source = f"pretrained:{Path(args.checkpoint).name}" if args.pretrained else str(args.checkpoint)
+    write_report(out, results, group=group, meta={"checkpoint": source,
                                                   "steps": args.steps, "seed": args.seed,
                                                   "counters": data["counters"]})
     if not args.no_gif:
