@@ -6,7 +6,8 @@ end while its slot is refilled by other vehicles. This base keeps that state, re
 at spawns (and for the lanes of a partial reset), and hands the subclass three hooks:
 
 * :meth:`sample` — fresh values ``[*shape, k]`` for new vehicles;
-* :meth:`write` — put the values where the policy and metrics see them (observation, entries);
+* :meth:`write` — put the values where the policy and metrics see them, typically through
+  :meth:`append_observation` (zeroed for empty slots), with :meth:`widen_specs` to match;
 * :meth:`reward` — the reward of a step, computed with the values of the vehicles that acted.
 
 A plugin adds a new trait by subclassing it (see the ``comfort`` transform of
@@ -15,12 +16,13 @@ A plugin adds a new trait by subclassing it (see the ``comfort`` transform of
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Composite
+from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs import Transform
 
 __all__ = ["PerVehicleTransform"]
@@ -39,8 +41,10 @@ class PerVehicleTransform(Transform):
     #: entries (relative to a group) a group needs to be conditioned automatically
     group_entries: tuple[NestedKey, ...] = ("is_init", "mask")
 
-    def __init__(self, groups: Sequence[str] | None = None, *, seed: int | None = None) -> None:
+    def __init__(self, groups: Sequence[str] | None = None, *, seed: int | None = None,
+                 observation_key: str = "observation") -> None:
         super().__init__(in_keys=[], out_keys=[])
+        self.observation_key = observation_key
         self._groups = list(groups) if groups is not None else None
         self._seed = seed
         self._gen: torch.Generator | None = None
@@ -59,6 +63,29 @@ class PerVehicleTransform(Transform):
                values: torch.Tensor) -> torch.Tensor | None:
         """The group's reward for the step ``td -> next_td``; ``None`` leaves it unchanged."""
         return None
+
+    # -- helpers for subclasses --------------------------------------------------------
+    def append_observation(self, td: TensorDictBase, group: str, shown: torch.Tensor) -> None:
+        """Append ``shown`` ``[*batch, n, m]`` to the group's observation, zeros for empty slots."""
+        mask = td.get((group, "mask"))[..., None]
+        shown = torch.where(mask, shown, torch.zeros_like(shown))
+        obs = td.get((group, self.observation_key))
+        td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
+
+    def widen_specs(self, observation_spec: Composite, columns: int,
+                    entries: dict[NestedKey, Callable[[torch.Size, Any], TensorSpec]]
+                    ) -> Composite:
+        """Specs to match :meth:`append_observation` (``columns`` more) and the added
+        ``entries`` (relative key -> ``spec(group_shape, device)``) for every group."""
+        for group in self.groups:
+            obs = observation_spec[group, self.observation_key]
+            observation_spec[group, self.observation_key] = Unbounded(
+                (*obs.shape[:-1], obs.shape[-1] + columns), dtype=obs.dtype, device=obs.device)
+            shape = observation_spec[group].shape
+            for key, make in entries.items():
+                rel = (key,) if isinstance(key, str) else tuple(key)
+                observation_spec[(group, *rel)] = make(shape, obs.device)
+        return observation_spec
 
     # -- state -------------------------------------------------------------------------
     @property

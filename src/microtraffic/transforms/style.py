@@ -85,7 +85,7 @@ class DrivingStyle(PerVehicleTransform):
         observation_key: str = "observation",
         seed: int | None = None,
     ) -> None:
-        super().__init__(groups, seed=seed)
+        super().__init__(groups, seed=seed, observation_key=observation_key)
         self.ranges = dict(DEFAULT_RANGES)
         for key, rng in (ranges or {}).items():
             _check_key(key, "ranges")
@@ -115,7 +115,6 @@ class DrivingStyle(PerVehicleTransform):
         if speed_scale <= 0:
             raise ValueError(f"speed_scale={speed_scale!r}; expected a positive number")
         self.speed_scale = float(speed_scale)
-        self.observation_key = observation_key
 
     def sample(self, shape: torch.Size, generator: torch.Generator) -> torch.Tensor:
         cols = []
@@ -128,11 +127,8 @@ class DrivingStyle(PerVehicleTransform):
         return torch.stack(cols, -1)
 
     def write(self, td: TensorDictBase, group: str, values: torch.Tensor) -> None:
-        mask = td.get((group, "mask"))[..., None]
         shown = torch.stack([values[..., 0], values[..., 1] / self.speed_scale], -1)
-        shown = torch.where(mask, shown, torch.zeros_like(shown))
-        obs = td.get((group, self.observation_key))
-        td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
+        self.append_observation(td, group, shown)
         for i, key in enumerate(STYLE_KEYS):
             td.set((group, "style", key), values[..., i : i + 1].clone())
 
@@ -152,16 +148,11 @@ class DrivingStyle(PerVehicleTransform):
                 + w["indecision"] * terms["indecision"] + w["speed"] * speed_vs_target)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for group in self.groups:
-            obs = observation_spec[group, self.observation_key]
-            shape = (*obs.shape[:-1], obs.shape[-1] + len(STYLE_KEYS))
-            observation_spec[group, self.observation_key] = Unbounded(
-                shape, dtype=obs.dtype, device=obs.device)
-            g = observation_spec[group]
-            observation_spec[group, "style"] = Composite(
-                {k: Unbounded((*g.shape, 1), device=obs.device) for k in STYLE_KEYS},
-                shape=g.shape, device=obs.device)
-        return observation_spec
+        def style_spec(shape: torch.Size, device: Any) -> Composite:
+            return Composite({k: Unbounded((*shape, 1), device=device) for k in STYLE_KEYS},
+                             shape=shape, device=device)
+
+        return self.widen_specs(observation_spec, len(STYLE_KEYS), {"style": style_spec})
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(groups={self._groups}, ranges={self.ranges}, "

@@ -66,7 +66,7 @@ class ComfortTransform(PerVehicleTransform):
         observation_key: str = "observation",
         seed: int | None = None,
     ) -> None:
-        super().__init__(groups, seed=seed)
+        super().__init__(groups, seed=seed, observation_key=observation_key)
         if len(weight_range) != 2:
             raise ValueError(f"weight_range={weight_range!r}; expected (low, high)")
         low, high = float(weight_range[0]), float(weight_range[1])
@@ -84,7 +84,6 @@ class ComfortTransform(PerVehicleTransform):
         self.weight_range = (low, high)
         self.fixed = None if fixed is None else float(fixed)
         self.accel_scale = float(accel_scale)
-        self.observation_key = observation_key
         self._dt = None if dt is None else float(dt)
 
     @property
@@ -104,10 +103,7 @@ class ComfortTransform(PerVehicleTransform):
         return low + (high - low) * torch.rand((*shape, 1), generator=generator)
 
     def write(self, td: TensorDictBase, group: str, values: torch.Tensor) -> None:
-        mask = td.get((group, "mask"))[..., None]
-        shown = torch.where(mask, values / self.weight_range[1], torch.zeros_like(values))
-        obs = td.get((group, self.observation_key))
-        td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
+        self.append_observation(td, group, values / self.weight_range[1])
         td.set((group, "comfort_weight"), values.clone())
 
     def penalty(self, td: TensorDictBase, next_td: TensorDictBase, group: str) -> torch.Tensor:
@@ -126,14 +122,8 @@ class ComfortTransform(PerVehicleTransform):
         return reward - self.penalty(td, next_td, group).to(reward.dtype)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        for group in self.groups:
-            obs = observation_spec[group, self.observation_key]
-            observation_spec[group, self.observation_key] = Unbounded(
-                (*obs.shape[:-1], obs.shape[-1] + 1), dtype=obs.dtype, device=obs.device)
-            g = observation_spec[group]
-            observation_spec[group, "comfort_weight"] = Unbounded(
-                (*g.shape, 1), device=obs.device)
-        return observation_spec
+        return self.widen_specs(observation_spec, 1, {
+            "comfort_weight": lambda shape, device: Unbounded((*shape, 1), device=device)})
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(groups={self._groups}, weight_range={self.weight_range}, "
