@@ -52,8 +52,10 @@ def main() -> None:
     args = parser.parse_args()
     print(f"machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
     start = time.perf_counter()
-    cli(["train", "roundabout", "num_envs=16", "typologies={'car': 8}", "--style",
-         "--workers", "2", "--n-steps", "10", "--seconds", str(args.minutes * 60),
+    # the Makefile's ROUNDABOUT recipe (main job and pretrained model)
+    cli(["train", "roundabout", "num_envs=16", "typologies={'car': 8}", "dt=0.4",
+         "max_vehicle_steps=150", "danger_time=4.0", "--style", "--workers", "2",
+         "--n-steps", "10", "--gamma", "0.98", "--seconds", str(args.minutes * 60),
          "--seed", str(args.seed), "--out", str(args.out), "--no-progress"])
     print(f"trained for {time.perf_counter() - start:.0f} s")
     report = args.out / "report"

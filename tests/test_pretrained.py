@@ -1,4 +1,4 @@
-"""The shipped pretrained roundabout model loads safely and drives better than chance."""
+"""The shipped pretrained roundabout model loads safely and drives safely."""
 
 from __future__ import annotations
 
@@ -37,4 +37,4 @@ def test_cli_evaluates_the_pretrained_model(capsys):
     assert "positive_ratio" in capsys.readouterr().out
 
 
-POSITIVE = 0.6  # the shipped model measured 0.82 (docs/pretrained.md)
+POSITIVE = 0.97  # the shipped model: 0.99-1.0 on seeds 11-13 (docs/pretrained.md)

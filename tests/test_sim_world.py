@@ -190,6 +190,25 @@ def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net
     assert float(out.entry_gap[0, 0]) > 2.0
 
 
+@pytest.mark.parametrize(("danger_time", "danger"), [(2.0, 0.0), (4.0, -1.0)])
+def test_danger_time_sets_the_gap_that_counts_as_dangerous(net, danger_time, danger):
+    a, b, k = next(
+        (a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
+        if net.c_yield[a, b, k] and net.c_merge[a, b, k]
+    )
+    w = make_world(net, n=2, envs=1, density=0.0, danger_time=danger_time)
+    w.reset(torch.zeros(1, dtype=torch.bool))
+    w.active[0] = True
+    w.route[0] = torch.tensor([a, b])
+    w.s[0, 0], w.v[0, 0] = float(net.c_in[a, b, k]) - 0.3, 5.0  # about to cross its line
+    # priority car expected at the zone in about 3 s (5 m/s, arrival model 1 m/s^2: 19.5 m)
+    w.s[0, 1], w.v[0, 1] = float(net.c_in[b, a, k]) - 19.5 - 5.0 * 0.2, 5.0
+    w.interaction = w._interact()
+    out = w.step(torch.zeros(1, 2))
+    assert 2.0 < float(out.entry_gap[0, 0]) < 4.0
+    assert float(out.terms["danger"][0, 0]) == danger
+
+
 def test_standing_still_on_a_clear_road_is_indecision(net):
     w = make_world(net, n=2, envs=1, density=0.0)
     w.reset(torch.zeros(1, dtype=torch.bool))
@@ -260,12 +279,16 @@ def test_features_describe_the_conflict_ahead(net):
     assert entering[2] == pytest.approx(12.0 / 50, abs=0.02)
     assert entering[3] == 1 and circulating[3] == 0  # who gives way at the next conflict
     # first neighbour of the entering car: the circulating one, 20 m from the point, priority
-    n0 = entering[8:13]
+    n0 = entering[8:15]
     assert n0[0] == 1
     assert n0[1] == pytest.approx(20.0 / 50, abs=0.02)
     assert n0[2] == pytest.approx(0.8) and n0[3] == 1
     assert n0[4] == pytest.approx(12.0 / 50, abs=0.02)
+    # expected arrival times at the point (s / 10): the circulating car 20/8, the own 12/4
+    assert n0[5] == pytest.approx(20.0 / 8.0 / 10, abs=0.005)
+    assert n0[6] == pytest.approx(12.0 / 4.0 / 10, abs=0.005)
     assert circulating[8 + 3] == 0  # seen from the ring, the entering car has no priority
+    assert circulating[8 + 5] == pytest.approx(12.0 / 4.0 / 10, abs=0.005)
 
 
 def test_discrete_idm_picks_the_largest_action_within_the_tolerance():

@@ -9,7 +9,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 from traffic_helpers import styled_roundabout
 
-from microtraffic.a3c import A3C, A3CConfig
+from microtraffic.a3c import A3C, A3CConfig, load_checkpoint
 from microtraffic.cli import main
 from microtraffic.envs import make
 from microtraffic.eval import traffic_metrics
@@ -35,16 +35,20 @@ def test_raster_net_is_the_papers():
 
 
 def _positive_ratio(actors, seed=7):
+    # sampled actions: the mode of an untrained policy is an arbitrary constant action (always
+    # brake, always accelerate), sampling it is the chance baseline
     torch.manual_seed(seed)
     env = styled_roundabout(num_envs=8, seed=seed)
-    m = traffic_metrics(env, TensorDictSequential(*actors), steps=400)["car"]
+    m = traffic_metrics(env, TensorDictSequential(*actors), steps=400, deterministic=False)["car"]
     assert m.ended > 50
     return m.positive_ratio
 
 
 @pytest.mark.slow
 def test_short_roundabout_run_beats_the_untrained_policy():
-    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, total_frames=24_000, seed=0)
+    # seeds 0-2: untrained 0.01-0.04, trained 0.70-0.75
+    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, gamma=0.98, total_frames=24_000,
+                       seed=0)
     trainer = A3C(styled_roundabout, traffic_actor_critic, config, progress=False)
     untrained = _positive_ratio([n.actor for n in trainer.global_nets.values()])
     trainer.train()
@@ -55,9 +59,11 @@ def test_short_roundabout_run_beats_the_untrained_policy():
 def test_cli_trains_and_writes_a_sweep_report(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", "roundabout", "num_envs=4", "typologies={'car': 4}", "--style",
-                 "--workers", "2", "--n-steps", "5", "--frames", "1500", "--out", str(run),
-                 "--no-progress"]) == 0
+                 "--style-weight", "danger=2.5", "--workers", "2", "--n-steps", "5",
+                 "--frames", "1500", "--out", str(run), "--no-progress"]) == 0
     ckpt = run / "checkpoint.pt"
+    meta = load_checkpoint(ckpt)["meta"]
+    assert meta["env"]["transforms"] == [["style", {"ranges": {}, "weights": {"danger": 2.5}}]]
     report = tmp_path / "report"
     assert main(["evaluate", str(ckpt), "--sweep", "aggressiveness=0,1", "--steps", "60",
                  "--report", str(report)]) == 0
@@ -73,6 +79,15 @@ def test_cli_trains_and_writes_a_sweep_report(tmp_path, capsys):
     assert main(["evaluate", str(ckpt), "--sweep", "patience=0,1"]) == 2
     assert "trained with styles ['aggressiveness', 'target_speed'], not 'patience'" in (
         capsys.readouterr().err)
+
+
+def test_cli_refuses_an_unknown_style_weight(capsys):
+    assert main(["train", "roundabout", "num_envs=1", "--style-weight", "fun=1.0",
+                 "--frames", "100", "--no-progress"]) == 2
+    assert "unknown reward term 'fun'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "roundabout", "--style-weight", "danger"])
+    assert "expected TERM=WEIGHT" in capsys.readouterr().err
 
 
 def test_sweep_refuses_an_untrained_style():

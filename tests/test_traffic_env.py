@@ -158,6 +158,8 @@ def test_world_horizon_truncates_the_root():
         (lambda: make_roundabout(actions=(-20.0, 0.0)), ValueError, "outside the vehicle limits"),
         (lambda: make_roundabout(reward_weights={"fun": 1.0}), ValueError, "unknown reward term"),
         (lambda: make_roundabout(num_envs=0), ValueError, "num_envs"),
+        (lambda: make_roundabout(danger_time=0.0), ValueError, "danger_time must be > 0"),
+        (lambda: make_roundabout(violation_brake=-1), ValueError, "violation_brake must be > 0"),
     ],
 )
 def test_bad_input_fails_with_a_clear_message(call, exc, match):
@@ -169,3 +171,8 @@ def test_custom_action_set():
     env = make_roundabout(num_envs=2, actions=(-3.0, -1.0, 0.0, 0.5, 1.5), seed=0)
     assert env.action_spec["car", "action"].space.n == 5
     check_env_specs(env)
+
+
+def test_reward_thresholds_reach_the_world():
+    env = make_roundabout(num_envs=1, danger_time=4.0, violation_brake=2.5)
+    assert env.world.danger_time == 4.0 and env.world.violation_brake == 2.5

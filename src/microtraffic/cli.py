@@ -44,6 +44,18 @@ def _range(text: str) -> tuple[str, list[float]]:
     return key, [lo, hi]
 
 
+def _weight(text: str) -> tuple[str, float]:
+    key, sep, raw = text.partition("=")
+    try:
+        value = float(raw)
+    except ValueError:
+        value = None
+    if not sep or not key or value is None:
+        raise argparse.ArgumentTypeError(
+            f"--style-weight {text!r}: expected TERM=WEIGHT, e.g. danger=1.0") from None
+    return key, value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="microtraffic", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -75,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="condition drivers on a sampled driving style (the 'style' transform)")
     t.add_argument("--style-range", type=_range, action="append", default=[],
                    metavar="KEY=LOW,HIGH", help="training range of a style key")
+    t.add_argument("--style-weight", type=_weight, action="append", default=[],
+                   metavar="TERM=WEIGHT", help="weight of a reward term in the style reward")
     t.add_argument("--out", type=Path, default=None, help="output folder (default runs/ENV)")
     t.add_argument("--logger", default="csv", help="csv, tensorboard, wandb or none")
     t.add_argument("--resume", type=Path, default=None, help="checkpoint to continue from")
@@ -88,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--steps", type=int, default=1000, help="world steps (traffic envs)")
     e.add_argument("--num-envs", type=int, default=None, help="lanes for traffic evaluation")
     e.add_argument("--seed", type=int, default=0)
-    e.add_argument("--stochastic", action="store_true", help="sample actions (single-agent)")
+    e.add_argument("--stochastic", action="store_true",
+                   help="sample actions instead of taking the mode of the policy")
     e.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="style sweep, e.g. aggressiveness=0,0.25,0.5,0.75,1")
     e.add_argument("--report", type=Path, default=None, help="report folder for sweeps")
@@ -104,8 +119,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from microtraffic.a3c import A3C, A3CConfig, load_checkpoint
 
     transforms: list[list[Any]] = []
-    if args.style or args.style_range:
-        transforms.append(["style", {"ranges": dict(args.style_range)}])
+    if args.style or args.style_range or args.style_weight:
+        style: dict[str, Any] = {"ranges": dict(args.style_range)}
+        if args.style_weight:
+            style["weights"] = dict(args.style_weight)
+        transforms.append(["style", style])
     recipe = {
         "env": {"name": args.env, "kwargs": dict(args.env_kwargs), "transforms": transforms},
         "nets": {"factory": args.nets, "hidden": list(args.hidden),
@@ -189,7 +207,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if not args.sweep:
         from microtraffic.eval import traffic_metrics
 
-        for group, m in traffic_metrics(env, policy, args.steps).items():
+        for group, m in traffic_metrics(env, policy, args.steps,
+                                        deterministic=not args.stochastic).items():
             print(f"{group}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
                                            for k, v in m.to_dict().items()))
         return 0
@@ -210,7 +229,8 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
     for key, values in sweeps:
         results[key] = {"learned": style_sweep(spec, list(actors.values()), key, values,
                                                steps=args.steps, num_envs=num_envs,
-                                               seed=args.seed)}
+                                               seed=args.seed,
+                                               deterministic=not args.stochastic)}
         if not args.no_idm:
             results[key]["idm"] = style_sweep(spec, None, key, values, steps=args.steps,
                                               num_envs=num_envs, seed=args.seed, idm=True)
@@ -218,6 +238,8 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
     source = f"pretrained:{Path(args.checkpoint).name}" if args.pretrained else str(args.checkpoint)
     write_report(out, results, group=group, meta={"checkpoint": source,
                                                   "steps": args.steps, "seed": args.seed,
+                                                  "actions": "sampled" if args.stochastic
+                                                  else "mode",
                                                   "counters": data["counters"]})
     if not args.no_gif:
         _episode_gif(env, list(actors.values()), out / "episode.gif", args.seed)

@@ -69,7 +69,9 @@ class TrafficEnv(EnvBase):
     """Batched traffic environment on any compiled layout (see the module docstring).
 
     ``layout`` is a :class:`~microtraffic.sim.network.Network` or a
-    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here).
+    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here). ``dt`` is both the
+    physics step and the decision interval; ``danger_time`` and ``violation_brake`` set when the
+    ``danger`` and ``yield_violation`` terms fire (see :mod:`microtraffic.sim.world`).
     """
 
     def __init__(
@@ -93,6 +95,8 @@ class TrafficEnv(EnvBase):
         raster_extent: float = 50.0,
         raster_frames: int = 4,
         spawn_speed: float = 5.0,
+        danger_time: float = 2.0,
+        violation_brake: float = 3.0,
         device: torch.device | str = "cpu",
         seed: int | None = None,
     ) -> None:
@@ -167,6 +171,8 @@ class TrafficEnv(EnvBase):
             density=density,
             max_vehicle_steps=max_vehicle_steps,
             spawn_speed=spawn_speed,
+            danger_time=danger_time,
+            violation_brake=violation_brake,
             device=device,
             generator=self._gen,
         )

@@ -85,12 +85,12 @@ class _Tally:
 
 
 def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 1000, *,
-                    deterministic: bool = False, groups: list[str] | None = None
+                    deterministic: bool = True, groups: list[str] | None = None
                     ) -> dict[str, TrafficMetrics]:
     """Run ``policy`` for ``steps`` world steps on every lane and measure each group.
 
-    The policy samples its actions by default (it is evaluated as it was trained);
-    ``deterministic=True`` takes the mode of its distribution instead.
+    The policy takes the mode of its action distribution by default (the driver as deployed:
+    exploration noise is a training device); ``deterministic=False`` samples, as in training.
     """
     if steps < 1:
         raise ValueError(f"steps={steps!r}; expected a positive integer")

@@ -73,10 +73,12 @@ def style_sweep(
     num_envs: int = 16,
     seed: int = 0,
     idm: bool = False,
+    deterministic: bool = True,
 ) -> list[tuple[float, dict[str, TrafficMetrics]]]:
     """Metrics per swept value, for the learned ``actors`` or (``idm=True``) the IDM baseline.
 
-    ``env_spec`` is ``{"name", "kwargs", "transforms"}`` as stored in a checkpoint's meta.
+    ``env_spec`` is ``{"name", "kwargs", "transforms"}`` as stored in a checkpoint's meta;
+    ``deterministic`` as in :func:`~microtraffic.eval.metrics.traffic_metrics`.
     """
     check_sweep(env_spec, key)
     out = []
@@ -92,5 +94,5 @@ def style_sweep(
             if not actors:
                 raise ValueError("style_sweep needs actors unless idm=True")
             policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
-        out.append((float(value), traffic_metrics(env, policy, steps)))
+        out.append((float(value), traffic_metrics(env, policy, steps, deterministic=deterministic)))
     return out

@@ -1,13 +1,18 @@
 """Compact feature observation, for fast CPU training.
 
-Per vehicle, ``8 + 5 * k`` floats, each roughly in [-1, 1]:
+Per vehicle, ``8 + 7 * k`` floats, each roughly in [-1, 1]:
 
 * own: speed / ``v_ref``, last acceleration / 3, distance to the next conflict point / ``d_ref``
   (1 if none), whether it gives way there, gap to the leader / ``d_ref`` (1 if none), leader
   speed / ``v_ref``, distance to goal / 100, elapsed time / time limit;
 * the ``k`` nearest vehicles (by their distance to the shared conflict point) on routes that
   conflict with the own route ahead: present flag, their distance to that point / ``d_ref``,
-  their speed / ``v_ref``, whether they have priority, the own distance to that point / ``d_ref``.
+  their speed / ``v_ref``, whether the own vehicle gives way to them there, the own distance to
+  that point / ``d_ref``, and both expected times to reach it at the current speeds / ``t_ref``.
+
+The two times make right of way a linear question for the policy (does the other one arrive
+about when I do?); without them, a learned driver had to divide distances by speeds and kept
+merging into priority vehicles that arrived at the same moment.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from torch import Tensor
 from microtraffic.sim.world import World
 
 OWN_FEATURES = 8
-PER_NEIGHBOUR = 5
+PER_NEIGHBOUR = 7
 
 
 def num_features(k: int) -> int:
@@ -26,8 +31,14 @@ def num_features(k: int) -> int:
     return OWN_FEATURES + PER_NEIGHBOUR * k
 
 
-def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0) -> Tensor:
-    """Feature observation ``[E, N, 8 + 5 k]`` (zeros for empty slots)."""
+def _time_to(dist: Tensor, speed: Tensor, t_ref: float) -> Tensor:
+    """Time to cover ``dist`` at ``speed`` (at least 1 m/s), / ``t_ref``, in [-1, 1]."""
+    return (dist / speed.clamp_min(1.0) / t_ref).clamp(-1.0, 1.0)
+
+
+def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0,
+             t_ref: float = 10.0) -> Tensor:
+    """Feature observation ``[E, N, 8 + 7 k]`` (zeros for empty slots)."""
     it = world.interaction
     E, N = world.E, world.N
     # next conflict point ahead on the own route (static: from the route's own table)
@@ -71,16 +82,20 @@ def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0)
     best, j = key.topk(n_take, dim=-1, largest=False)
     present = torch.isfinite(best)
     # all per-pair columns at once, then one gather of the chosen neighbours
+    v_other = world.v[:, None, :].expand(E, N, N)
+    own_d = torch.where(torch.isfinite(d_next_k), d_next_k, torch.zeros_like(d_next_k))
     pair = torch.stack(
         [
             torch.ones_like(o_dist),
             (o_dist / d_ref).clamp(-1.0, 1.0),
-            world.v[:, None, :].expand(E, N, N) / v_ref,
+            v_other / v_ref,
             pick(it.yields).float(),
             (d_next_k / d_ref).clamp(-1.0, 1.0),
+            _time_to(o_dist, v_other, t_ref),
+            _time_to(own_d, world.v[:, :, None].expand(E, N, N), t_ref),
         ],
         -1,
-    )  # [E, N, N, 5]
+    )  # [E, N, N, PER_NEIGHBOUR]
     neigh = torch.gather(pair, 2, j[..., None].expand(E, N, n_take, PER_NEIGHBOUR))
     neigh = neigh * present[..., None]
     if n_take < k:

@@ -84,6 +84,10 @@ class World:
             raise ValueError(
                 f"density must be >= 0 (vehicles per second per entry), got {density!r}"
             )
+        if not danger_time > 0:
+            raise ValueError(f"danger_time must be > 0 (seconds), got {danger_time!r}")
+        if not violation_brake > 0:
+            raise ValueError(f"violation_brake must be > 0 (m/s^2), got {violation_brake!r}")
         if int(max_vehicle_steps) < 1:
             raise ValueError(f"max_vehicle_steps must be >= 1, got {max_vehicle_steps!r}")
         if int(num_envs) < 1:

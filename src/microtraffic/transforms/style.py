@@ -42,12 +42,13 @@ DEFAULT_RANGES: dict[str, tuple[float, float]] = {
     "aggressiveness": (0.0, 1.0),
     "target_speed": (4.5, 8.5),
 }
-# Chosen on the roundabout: a stronger speed weight (0.05) or yield weight (0.3) made drivers
-# crash more often (about 24 % against about 12-20 % after the same training).
+# Chosen on the roundabout (docs/pretrained.md): danger 1.0 (with the recipe's 4 s danger time)
+# kept crashes as rare as 0.2 did and made drivers accept longer gaps on average; earlier, a
+# stronger speed weight (0.05) or yield weight (0.3) made drivers crash more often.
 DEFAULT_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
-    "danger": 0.2,
+    "danger": 1.0,
     "yield_violation": 0.1,
     "indecision": 0.01,
     "speed": 0.02,
