@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO   ?= runs/demo
 DEMO_SECONDS ?= 240
-PRETRAIN_SECONDS ?= 1200
+PRETRAIN_SECONDS ?= 1800
 # The roundabout recipe of the main job and of the pretrained model (docs/pretrained.md):
 # decisions every 0.4 s (gamma 0.98 keeps the 0.99-per-0.2-s horizon), 60 s per vehicle, and
 # "danger" for entering with a priority vehicle less than 4 s away (priced by 1 - aggressiveness).

@@ -1,9 +1,10 @@
 """Roundabout drivers trained from scratch on a fixed wall-clock budget, then a style sweep.
 
-Trains multi-agent A3C (features mode, parameter sharing, driving styles, 2 workers) on the
-built-in roundabout for ``--minutes`` (default 30), evaluates the learned drivers and the IDM
-baseline on the same aggressiveness and target-speed sweeps, prints the table, and checks the
-targets of the issue that asked for it:
+Trains multi-agent A3C (features mode, parameter sharing, driving styles, 2 workers; the
+Makefile's ``ROUNDABOUT`` recipe) on the built-in roundabout for ``--minutes`` (default 30),
+evaluates the learned drivers (the mode of the policy) and the IDM baseline on the same
+aggressiveness and target-speed sweeps, prints the table, and checks the targets of the issue
+that asked for it:
 
 * positive-ending ratio >= 0.99 at every aggressiveness in [0, 1] (the paper: 0.985-1.0);
 * crash ratio <= 0.5 %;

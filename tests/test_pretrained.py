@@ -37,4 +37,4 @@ def test_cli_evaluates_the_pretrained_model(capsys):
     assert "positive_ratio" in capsys.readouterr().out
 
 
-POSITIVE = 0.97  # the shipped model: 0.99-1.0 on seeds 11-13 (docs/pretrained.md)
+POSITIVE = 0.97  # the shipped model: 0.996-1.0 on seeds 11-13 (docs/pretrained.md)

@@ -42,9 +42,11 @@ DEFAULT_RANGES: dict[str, tuple[float, float]] = {
     "aggressiveness": (0.0, 1.0),
     "target_speed": (4.5, 8.5),
 }
-# Chosen on the roundabout (docs/pretrained.md): danger 1.0 (with the recipe's 4 s danger time)
-# kept crashes as rare as 0.2 did and made drivers accept longer gaps on average; earlier, a
-# stronger speed weight (0.05) or yield weight (0.3) made drivers crash more often.
+# Chosen on the roundabout (docs/pretrained.md), 8-minute runs of the main job's recipe: danger
+# 1.0 (with its 4 s danger time) kept crashes as rare as 0.2 did (under 1 %) and made drivers
+# accept longer gaps; danger 3.0 widened the gaps further (6.6 s calm, 6.1 s aggressive) but
+# tripled crashes (2-3 %). Earlier, a stronger speed weight (0.05) or yield weight (0.3) made
+# drivers crash more often.
 DEFAULT_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
