@@ -46,6 +46,9 @@ A later ``--quick --threads 1`` run with the machine otherwise idle (load 1.0): 
 111,673 / 482,249 agent-steps/s at 1 / 64 / 1024 envs; raster 2,523 / 6,980 at 1 / 64 envs
 (default allocator); highway-env 133.6 vehicle-steps/s, so features@1024 is 3,610x; VMAS
 navigation 490 / 29,501 / 128,885 (microtraffic 7.4x / 3.8x / 3.7x); road_traffic 157 / 946.
+After the features gained two arrival times per neighbour (36 floats instead of 28), the same
+command (load 1.5): features 3,731 / 157,353 / 488,076; raster 2,499 / 9,859; highway-env
+209.9 (features@1024 2,326x); VMAS navigation 1,242 / 59,108 / 229,674 (3.0x / 2.7x / 2.1x).
 
 Against the targets: highway-env >= 1000x is met; features >= 500k at 1024 envs was reached by
 the bare step timing (590k) but not by the end-to-end loop under contention (379-471k); raster
