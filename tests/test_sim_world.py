@@ -14,6 +14,14 @@ def net():
     return roundabout(arms=3)
 
 
+def yielding_merge(net):
+    """(a, b, k): an entering route ``a`` that gives way to a ring route ``b`` at merge ``k``."""
+    return next(
+        (a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
+        if net.c_yield[a, b, k] and net.c_merge[a, b, k]
+    )
+
+
 def make_world(net, n=8, envs=8, seed=0, **kw):
     gen = torch.Generator().manual_seed(seed)
     return World(net, [VehicleParams()] * n, envs, generator=gen, **kw)
@@ -161,11 +169,7 @@ def test_pruned_crash_detection_matches_the_dense_overlap_test(net):
 
 
 def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net):
-    # an entering route a that gives way to a ring route b at a merge
-    a, b, k = next(
-        (a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
-        if net.c_yield[a, b, k] and net.c_merge[a, b, k]
-    )
+    a, b, k = yielding_merge(net)
     w = make_world(net, n=3, envs=1, density=0.0)
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0, :2] = True
@@ -192,10 +196,7 @@ def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net
 
 @pytest.mark.parametrize(("danger_time", "danger"), [(2.0, 0.0), (4.0, -1.0)])
 def test_danger_time_sets_the_gap_that_counts_as_dangerous(net, danger_time, danger):
-    a, b, k = next(
-        (a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
-        if net.c_yield[a, b, k] and net.c_merge[a, b, k]
-    )
+    a, b, k = yielding_merge(net)
     w = make_world(net, n=2, envs=1, density=0.0, danger_time=danger_time)
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0] = True
@@ -261,10 +262,7 @@ def test_short_entry_lanes_use_the_route_map_for_spawn_clearance():
 def test_features_describe_the_conflict_ahead(net):
     from microtraffic.sim.features import features
 
-    a, b, k = next(
-        (a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
-        if net.c_yield[a, b, k] and net.c_merge[a, b, k]
-    )
+    a, b, k = yielding_merge(net)
     w = make_world(net, n=2, envs=1, density=0.0)
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0] = True

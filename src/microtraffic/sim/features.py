@@ -83,7 +83,6 @@ def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0,
     present = torch.isfinite(best)
     # all per-pair columns at once, then one gather of the chosen neighbours
     v_other = world.v[:, None, :].expand(E, N, N)
-    own_d = torch.where(torch.isfinite(d_next_k), d_next_k, torch.zeros_like(d_next_k))
     pair = torch.stack(
         [
             torch.ones_like(o_dist),
@@ -92,7 +91,7 @@ def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0,
             pick(it.yields).float(),
             (d_next_k / d_ref).clamp(-1.0, 1.0),
             _time_to(o_dist, v_other, t_ref),
-            _time_to(own_d, world.v[:, :, None].expand(E, N, N), t_ref),
+            _time_to(d_next_k, world.v[:, :, None], t_ref),
         ],
         -1,
     )  # [E, N, N, PER_NEIGHBOUR]
