@@ -1,8 +1,10 @@
 """Simulator throughput: agent-steps per second through the TorchRL env step (random actions).
 
-Measures microtraffic's roundabout for ``num_envs`` in {1, 64, 1024} x ``obs_mode`` in
-{features, raster}, and in the same run highway-env ``roundabout-v0`` and VMAS ``navigation``
-(and ``road_traffic`` when it builds), then prints ratios and the machine.
+Measures microtraffic's roundabout (8 learning cars per world) with features at ``num_envs`` in
+{1, 64, 1024} and raster at {1, 64, 256, 1024} (1024 skipped with ``--quick``), the bare step at
+1024 envs with features (one random action reused, so no action sampling in the loop), and in
+the same run highway-env ``roundabout-v0`` and VMAS ``navigation`` and ``road_traffic``; then
+prints ratios and the machine.
 
 Units. An agent-step is one vehicle advancing one env step. microtraffic steps ``dt = 0.2`` s of
 simulated time; highway-env's ``roundabout-v0`` env step is 1 s (15 simulation sub-steps at its
@@ -10,66 +12,62 @@ default policy frequency of 1 Hz), so its vehicle-steps are counted per env step
 vehicle on its road, and the simulated-seconds ratio (vehicle-seconds of traffic per wall-clock
 second) is printed too. VMAS agents are counted per env step (``dt = 0.1`` s).
 
-Usage: ``python benchmarks/sim_throughput.py [--quick] [--threads N] [--tune-allocator]``.
+Usage: ``python benchmarks/sim_throughput.py [--quick] [--threads N] [--tune-allocator]
+[--no-peers]``.
 
-Measured on the development VM (2 vCPUs, Linux 6.18, torch 2.13.0 CPU, torchrl 0.14.1), always
-while another job (a two-worker A3C training run, load average 3.7-3.9) shared both cores, so
-these are lower bounds and vary run to run (agent-steps/s, ``--threads 1 --tune-allocator``):
+What it printed on the development VM (2 vCPUs, Linux 6.18, torch 2.13.0 CPU, torchrl 0.14.1),
+three ``--quick`` runs one after the other with the machine otherwise idle (load average
+0.0-0.6), in agent-steps/s:
 
-==================  ===========  ===========  ===========
-num_envs            1            64           1024
-==================  ===========  ===========  ===========
-features (run A)    2,509        126,654      470,731
-features (run B)    3,986        135,779      379,136
-raster (run A)      2,637        16,997       24,177
-raster (run B)      1,551        14,595       32,590
-features (run C)    3,171        122,217      401,490
-raster (run C)      1,886        16,000       (skipped)
-==================  ===========  ===========  ===========
+=================================  =======  =======  =======  =======
+num_envs                           1        64       256      1024
+=================================  =======  =======  =======  =======
+features, 1 thread                 4,615    190,240  -        645,352
+features bare step, 1 thread       -        -        -        641,450
+raster, 1 thread                   3,546    12,328   11,202   -
+features, 1 thread, tune-alloc.    4,433    188,467  -        664,999
+features bare step, same           -        -        -        675,781
+raster, 1 thread, tune-alloc.      3,690    29,809   34,126   -
+features, 2 threads, tune-alloc.   4,465    171,646  -        889,136
+features bare step, same           -        -        -        921,500
+raster, 2 threads, tune-alloc.     3,649    43,321   55,635   -
+=================================  =======  =======  =======  =======
 
-(run C: final code, ``--quick``, load average 6.8.)
+(``--quick --threads 1``; ``--quick --threads 1 --tune-allocator --no-peers``; ``--quick
+--threads 2 --tune-allocator --no-peers``. The bare step is as fast as the loop that samples
+random actions: sampling costs nothing measurable.)
 
-* The bare env step at 1024 envs x 8 cars, timed alone in the same conditions: 13.9 ms, i.e.
-  about 590k agent-steps/s; the end-to-end loop above also pays the random-action sampling.
-* Raster with 2 threads at a lighter moment (load 2.8): 45k (64 envs) and 53k (256 envs) with
-  ``tune_allocator()``, 11k and 15k without it.
-* With 2 threads while the other job used both cores, everything collapsed (features at 1024
-  envs: 5-12k agent-steps/s): OpenMP threads oversubscribed. Use 1 thread on shared cores.
-* highway-env ``roundabout-v0``: 119-167 vehicle-steps/s (about 4 vehicles, one env step = 1 s
-  simulated), so features at 1024 envs is 2,800-3,200x its vehicle-steps/s (560-640x in
-  simulated vehicle-seconds per second, our step being 0.2 s).
-* VMAS ``navigation`` (4 agents): 581-642 / 33.6-38.8k / 118-122k agent-steps/s, microtraffic
-  features 3.2-6.2x faster at each size; ``road_traffic``: 66-135 / 871-1,142 agent-steps/s
-  (18-156x), too slow to run at 1024 envs here.
+Peers in the first run: highway-env ``roundabout-v0`` 225.0 vehicle-steps/s, so features at
+1024 envs is 2,869x its vehicle-steps/s (574x in simulated vehicle-seconds per second, our step
+being 0.2 s); VMAS ``navigation`` 1,240 / 61,642 / 257,477 agent-steps/s at 1 / 64 / 1024 envs
+(microtraffic features 3.72x / 3.09x / 2.51x); ``road_traffic`` 190 / 1,464 at 1 / 64 envs
+(24x / 130x), too slow to run at 1024 envs here.
 
-A later ``--quick --threads 1`` run with the machine otherwise idle (load 1.0): features 3,620 /
-111,673 / 482,249 agent-steps/s at 1 / 64 / 1024 envs; raster 2,523 / 6,980 at 1 / 64 envs
-(default allocator); highway-env 133.6 vehicle-steps/s, so features@1024 is 3,610x; VMAS
-navigation 490 / 29,501 / 128,885 (microtraffic 7.4x / 3.8x / 3.7x); road_traffic 157 / 946.
-After the features gained two arrival times per neighbour (36 floats instead of 28), the same
-command (load 1.5): features 3,731 / 157,353 / 488,076; raster 2,499 / 9,859; highway-env
-209.9 (features@1024 2,326x); VMAS navigation 1,242 / 59,108 / 229,674 (3.0x / 2.7x / 2.1x).
+Against the targets, on an idle machine: highway-env >= 1000x is met (2,869x); features
+>= 500k agent-steps/s at 1024 envs is met end to end (645k with 1 thread, 889k with 2);
+raster >= 30k is met only with ``--tune-allocator`` (34k at 256 envs with 1 thread, 43k / 56k
+at 64 / 256 envs with 2), not with the default allocator (11-12k).
 
-Against the targets: highway-env >= 1000x is met; features >= 500k at 1024 envs was reached by
-the bare step timing (590k) but not by the end-to-end loop under contention (379-471k); raster
->= 30k was reached only with ``tune_allocator()`` (24-53k), not with the default allocator.
+These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
+while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
+5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.
 
 What profiling found:
 
 * The step is dominated by the pairwise relation pass (``sim/interaction.py``): a handful of
   gathers from the route tables and about forty element-wise ops on ``[E, N, N, K]``. Advanced
-  indexing (``t[idx]``) on CPU was 3-5x slower than ``torch.take`` / ``index_select`` on the same
-  data, and reading bool flags out of a packed float table with strides cost more than the
-  arithmetic; both were replaced.
+  indexing (``t[idx]``) on CPU was several times slower than ``torch.take`` / ``index_select``
+  on the same data, and reading bool flags out of a packed float table with strides cost more
+  than the arithmetic; both were replaced.
 * An in-place ``|=`` on the slot mask aliased the "acted" output of the same step (a test caught
   it); state tensors are now rebound, never mutated, inside ``World.step``.
 * Raster mode is bound by memory traffic, not arithmetic: a fresh float32 ``[E, n, 7, 84, 84]``
-  tensor is 197 kB per agent, and on this VM a freshly allocated (page-faulting) 100 MB buffer
-  costs ~40 ms to fill, against ~15 ms in place. Static layers (navigable space, own path,
-  give-way lines) are precomputed every metre of every route, bit-packed (1 byte per pixel) and
-  gathered; obstacles are splatted as ~55 points per footprint and written with one
-  ``index_put_``; the output is written once (no ``cat``/``where`` passes). The affine-grid crop
-  is only used once, at construction.
+  tensor is 197 kB per agent, and filling a freshly allocated (page-faulting) buffer costs
+  several times more than filling one in place, hence ``tune_allocator()``. Static layers
+  (navigable space, own path, give-way lines) are precomputed every metre of every route,
+  bit-packed (1 byte per pixel) and gathered; obstacles are splatted as ~55 points per footprint
+  and written with one ``index_put_``; the output is written once (no ``cat``/``where`` passes).
+  The affine-grid crop is only used once, at construction.
 """
 
 from __future__ import annotations
@@ -81,6 +79,8 @@ import time
 from collections.abc import Callable
 
 import torch
+
+CARS = 8  # learning cars per roundabout
 
 
 def _rate(step: Callable[[], int], seconds: float, warmup: int = 3, min_steps: int = 3) -> float:
@@ -94,15 +94,22 @@ def _rate(step: Callable[[], int], seconds: float, warmup: int = 3, min_steps: i
     return done / (time.perf_counter() - t0)
 
 
-def bench_microtraffic(num_envs: int, obs_mode: str, seconds: float, cars: int = 8) -> float:
+def bench_microtraffic(num_envs: int, obs_mode: str, seconds: float, cars: int = CARS,
+                       sample: bool = True) -> float:
+    """Agent-steps/s of the TorchRL env step; ``sample=False`` reuses one random action
+    (the bare step: no action sampling in the loop)."""
     from microtraffic import envs
 
     env = envs.make("roundabout", num_envs=num_envs, typologies={"car": cars},
                     obs_mode=obs_mode, seed=0)
     state = {"td": env.reset()}
+    action = env.rand_action(state["td"].clone())["car", "action"].clone()
 
     def step() -> int:
-        td = env.rand_action(state["td"])
+        if sample:
+            td = env.rand_action(state["td"])
+        else:
+            td = state["td"].set(("car", "action"), action)
         _, state["td"] = env.step_and_maybe_reset(td)
         return num_envs * cars
 
@@ -174,14 +181,17 @@ def main() -> None:
           f"({torch.get_num_threads()} threads)")
     sizes = (1, 64, 1024)
     ours: dict[tuple[int, str], float] = {}
-    for obs_mode in ("features", "raster"):
-        for n in sizes:
+    for obs_mode, mode_sizes in (("features", sizes), ("raster", (1, 64, 256, 1024))):
+        for n in mode_sizes:
             if obs_mode == "raster" and n == 1024 and args.quick:
                 continue
-            rate = bench_microtraffic(n, obs_mode, seconds if n < 1024 else max(seconds, 2.0))
+            rate = bench_microtraffic(n, obs_mode, seconds if n < 256 else max(seconds, 2.0))
             ours[(n, obs_mode)] = rate
             print(f"microtraffic roundabout {obs_mode:8s} num_envs={n:5d}: "
-                  f"{rate:12,.0f} agent-steps/s")
+                  f"{rate:12,.0f} agent-steps/s ({n * CARS / rate * 1e3:7.2f} ms per step)")
+    bare = bench_microtraffic(1024, "features", max(seconds, 2.0), sample=False)
+    print(f"microtraffic roundabout features num_envs= 1024, bare step (one action reused, no "
+          f"sampling): {bare:12,.0f} agent-steps/s ({1024 * CARS / bare * 1e3:.2f} ms per step)")
     if args.no_peers:
         return
     hw = bench_highway(seconds * 2)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 
@@ -18,29 +19,42 @@ def cartpole(num_envs: int = 4) -> EnvBase:
     return make("gym", id="CartPole-v1", num_envs=num_envs)
 
 
-class _KillAfter(Transform):
-    """Kills its own process (as an OOM killer would) after ``steps`` steps."""
+class _Fault(Transform):
+    """Injects one fault into the env it wraps, counted in steps of that env (per process):
+    ``kill`` (SIGKILL itself, as an OOM killer would), ``raise``, or ``reward`` (the reward
+    becomes ``value`` from step ``after`` on, for ``lasting`` steps)."""
 
-    def __init__(self, steps: int, raise_instead: bool = False) -> None:
+    def __init__(self, kind: str, after: int, value: float = math.nan,
+                 lasting: int | None = None) -> None:
         super().__init__()
-        self.left = steps
-        self.raise_instead = raise_instead
+        self.kind, self.after, self.value, self.lasting = kind, after, value, lasting
+        self.steps = 0
 
     def _step(self, tensordict, next_tensordict):
-        self.left -= 1
-        if self.left <= 0:
-            if self.raise_instead:
-                raise RuntimeError("simulated failure inside the env")
+        self.steps += 1
+        if self.steps < self.after:
+            return next_tensordict
+        if self.kind == "kill":
             os.kill(os.getpid(), signal.SIGKILL)
+        if self.kind == "raise":
+            raise RuntimeError("simulated failure inside the env")
+        if self.lasting is None or self.steps < self.after + self.lasting:
+            next_tensordict.set("reward", next_tensordict.get("reward").fill_(self.value))
         return next_tensordict
 
 
 def dying_cartpole(steps: int = 30) -> EnvBase:
-    return TransformedEnv(cartpole(), _KillAfter(steps))
+    return TransformedEnv(cartpole(), _Fault("kill", steps))
 
 
 def raising_cartpole(steps: int = 30) -> EnvBase:
-    return TransformedEnv(cartpole(), _KillAfter(steps, raise_instead=True))
+    return TransformedEnv(cartpole(), _Fault("raise", steps))
+
+
+def poisoned_cartpole(after: int = 50, value: float = math.nan,
+                      lasting: int | None = None) -> EnvBase:
+    """CartPole whose reward turns ``value`` (NaN, inf, 1e30) after ``after`` steps."""
+    return TransformedEnv(cartpole(), _Fault("reward", after, value, lasting))
 
 
 def shared_trunk_nets(env: EnvBase):

@@ -9,6 +9,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.distributions import Categorical
 from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.objectives import ValueEstimators
+from torchrl.objectives.value import TD1Estimator
 
 from microtraffic.objectives import A3CLoss
 
@@ -86,10 +88,9 @@ def test_single_agent_matches_algorithm_4(reduction, masked):
     mask = torch.tensor([[True, True, False, True, True]])
     if masked:
         td["valid"] = mask
-    loss = A3CLoss(
-        actor, critic, entropy_coeff=0.0, reduction=reduction, gamma=GAMMA,
-        mask_key="valid" if masked else None,
-    )
+    loss = A3CLoss(actor, critic, entropy_coeff=0.0, critic_coeff=1.0, reduction=reduction,
+                   mask_key="valid" if masked else None)
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
     out = loss(td)
 
     with torch.no_grad():
@@ -153,7 +154,9 @@ def test_group_with_team_done_and_agent_mask(reduction):
         },
         batch_size=[1, 5],
     )
-    loss = A3CLoss(actor, critic, entropy_coeff=0.0, reduction=reduction, gamma=GAMMA, group=g)
+    loss = A3CLoss(actor, critic, entropy_coeff=0.0, critic_coeff=1.0, reduction=reduction,
+                   group=g)
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
     out = loss(td)
     assert torch.isfinite(out["loss_objective"]) and torch.isfinite(out["loss_critic"])
 
@@ -183,5 +186,34 @@ def test_bad_arguments_are_named():
         A3CLoss(actor, critic, reduction="avg")
     with pytest.raises(ValueError, match="loss_critic_type='huber'"):
         A3CLoss(actor, critic, loss_critic_type="huber")
-    with pytest.raises(ValueError, match="gamma=1.5"):
-        A3CLoss(actor, critic, gamma=1.5)
+    with pytest.raises(ValueError, match="entropy_coeff=-1"):
+        A3CLoss(actor, critic, entropy_coeff=-1)
+    with pytest.raises(TypeError):  # the discount belongs to the value estimator, as in TorchRL
+        A3CLoss(actor, critic, gamma=0.9)
+
+
+def test_configured_the_torchrl_way_keys_after_construction():
+    """Construct, then ``set_keys`` and ``make_value_estimator``, as TorchRL's own losses are
+    configured: the value estimator is built lazily, so the group's keys reach it."""
+    g = "car"
+    actor, critic = _nets(g)
+    obs, next_obs, reward, terminated, truncated, action = _segment(2)
+    td = TensorDict({g: {"observation": obs, "action": action},
+                     "next": {g: {"observation": next_obs, "reward": reward,
+                                  "done": terminated | truncated, "terminated": terminated}}},
+                    batch_size=[1, 5])
+    loss = A3CLoss(actor, critic, entropy_coeff=0.0)
+    loss.set_keys(**{k: (g, v) for k, v in {
+        "action": "action", "reward": "reward", "done": "done", "terminated": "terminated",
+        "value": "state_value", "advantage": "advantage", "value_target": "value_target",
+        "sample_log_prob": "action_log_prob"}.items()})
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    by_keys = loss(td.clone())
+    short = A3CLoss(actor, critic, entropy_coeff=0.0, group=g)
+    short.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    shorthand = short(td.clone())
+    for k in ("loss_objective", "loss_critic"):
+        torch.testing.assert_close(by_keys[k], shorthand[k])
+    default = A3CLoss(actor, critic, entropy_coeff=0.0, group=g)  # TorchRL's default discount
+    assert default.value_estimator.gamma == pytest.approx(0.99)
+    assert isinstance(default.value_estimator, TD1Estimator)

@@ -9,6 +9,7 @@ import time
 import pytest
 import torch
 from a3c_helpers import cartpole, dying_cartpole, raising_cartpole, shared_trunk_nets
+from tensordict import TensorDict
 from torchrl.envs import RewardSum, TransformedEnv
 
 from microtraffic.a3c import (
@@ -20,7 +21,9 @@ from microtraffic.a3c import (
     load_checkpoint,
     push_gradients,
 )
-from microtraffic.nets import mlp_actor_critic
+from microtraffic.a3c.episodes import EpisodeReturns, LaneEpisodeEnds
+from microtraffic.envs import make
+from microtraffic.nets import mlp_actor_critic, traffic_actor_critic
 from microtraffic.objectives import A3CLoss
 
 
@@ -86,12 +89,47 @@ def test_two_workers_update_the_same_global_nets_concurrently():
 
 
 def test_delayed_a3c_pushes_once_per_episode():
+    # one lane: every episode end is one push, and nothing else pushes
     trainer = A3C(functools.partial(cartpole, 1), mlp_actor_critic,
                   _config(update="episode", num_workers=1, total_frames=1_500), progress=False)
     result = trainer.train()
-    segments = result.frames // 5
-    assert 0 < result.updates < segments / 3  # CartPole episodes last >= 8 steps
-    assert result.updates <= result.episodes
+    assert result.episodes >= 20
+    assert result.updates == result.episodes
+    opt = trainer.optimizers[""]
+    assert {int(opt.state[p]["step"]) for p in trainer.global_nets[""].parameters()} == {
+        result.updates}
+
+
+def test_delayed_a3c_pushes_once_every_lane_has_ended_an_episode():
+    done = torch.zeros(3, 4, 1, dtype=torch.bool)  # [lanes, steps, 1]
+    rule = LaneEpisodeEnds(torch.Size([3]), [EpisodeReturns("reward")])
+
+    def segment(*ends):
+        d = done.clone()
+        for lane, step in ends:
+            d[lane, step] = True
+        return TensorDict({"next": {"done": d, "reward": torch.zeros(3, 4, 1)}}, [3, 4])
+
+    assert not rule.all_ended(segment((0, 1), (1, 3)))  # lane 2 still driving
+    assert not rule.all_ended(segment((0, 2)))
+    assert rule.all_ended(segment((2, 0)))  # now every lane has ended one: push
+    assert not rule.all_ended(segment((0, 0), (1, 0)))  # counting starts afresh
+    assert rule.all_ended(segment((2, 3)))
+
+
+def test_delayed_a3c_trains_multi_agent_traffic():
+    # a lane of a traffic world ends an episode whenever one of its vehicles does
+    factory = functools.partial(make, "roundabout", num_envs=2, typologies={"car": 4},
+                                max_vehicle_steps=30)
+    trainer = A3C(factory, traffic_actor_critic, _config(update="episode", num_workers=1,
+                                                         total_frames=600), progress=False)
+    before = [p.detach().clone() for p in trainer.global_nets["car"].parameters()]
+    result = trainer.train()
+    segments = result.frames // (5 * 2)
+    assert 0 < result.updates < segments  # some segments ended no lane's last episode
+    assert result.episodes > result.updates  # several vehicle episodes per push
+    after = list(trainer.global_nets["car"].parameters())
+    assert all(not torch.equal(b, a) for b, a in zip(before, after))
 
 
 @pytest.mark.parametrize("factory,pattern", [
@@ -133,7 +171,7 @@ def test_checkpoint_resume_continues_counters(tmp_path):
 def test_checkpoint_with_pickled_objects_is_refused(tmp_path):
     bad = tmp_path / "bad.pt"
     torch.save({"format": "microtraffic.a3c/1", "obj": TransformedEnv}, bad)
-    with pytest.raises(ValueError, match="not a loadable microtraffic checkpoint"):
+    with pytest.raises(ValueError, match="holds pickled Python objects"):
         load_checkpoint(bad)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.pt")
@@ -159,12 +197,16 @@ def test_unpicklable_factory_fails_before_any_process():
 
 
 def test_reward_sum_reports_episode_returns():
+    # CartPole pays 1 per step: an episode's return is its length, counted here independently
     env = TransformedEnv(cartpole(), RewardSum())
     batch = _batch(env, mlp_actor_critic(env)[0], steps=80)
-    done = batch["next", "done"]
+    done = batch["next", "done"].squeeze(-1)  # [lanes, steps]
     assert done.any()
-    returns = batch["next", "episode_reward"][done]
-    assert (returns >= 8).all()  # a CartPole episode lasts at least 8 steps
+    for lane in range(done.shape[0]):
+        ends = done[lane].nonzero().flatten().tolist()
+        starts = [0] + [e + 1 for e in ends[:-1]]
+        for start, end in zip(starts, ends):
+            assert batch["next", "episode_reward"][lane, end].item() == end - start + 1
 
 
 def test_target_return_stops_the_run_early():

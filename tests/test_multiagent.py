@@ -6,11 +6,12 @@ import functools
 
 import pytest
 import torch
-from marl_helpers import navigation, spread, two_typologies
+from marl_helpers import leaving_agents, navigation, two_typologies
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import check_env_specs
 
 from microtraffic.a3c import A3C, A3CConfig, ActorCritic, push_gradients
+from microtraffic.a3c.episodes import EpisodeReturns
 from microtraffic.envs import make
 from microtraffic.nets import multiagent_mlp_actor_critic
 from microtraffic.objectives import A3CLoss
@@ -92,13 +93,70 @@ def test_two_typologies_train_in_separate_global_nets():
     assert set(result.group_returns) == {"agent_0", "agent_1"}
 
 
+def _forward_probability(actor, env) -> torch.Tensor:
+    """Each agent's probability of stepping forward at the start of an episode."""
+    with torch.no_grad():
+        return actor(env.reset())["agent", "logits"].softmax(-1)[..., 1]
+
+
+def _garble(batch, where):
+    """A copy of ``batch`` with huge rewards and observations in the ``where`` entries."""
+    out = batch.clone()
+    for key, value in ((("agent", "observation"), 1e3), (("next", "agent", "observation"), -1e3),
+                       (("next", "agent", "reward"), 1e3)):
+        out.get(key)[where] = value
+    return out
+
+
 def test_pettingzoo_plugin_with_masks_trains():
-    env = spread()
+    from torchrl.collectors import Collector
+
+    env = leaving_agents()
     check_env_specs(env)
-    assert ("agent", "mask") in env.full_observation_spec.keys(True)  # agents may leave
-    config = A3CConfig(num_workers=2, n_steps=5, total_frames=600, log_interval=0.2)
-    result = A3C(spread, multiagent_mlp_actor_critic, config, progress=False).train()
+    assert ("agent", "mask") in env.full_observation_spec.keys(True)
+    torch.manual_seed(0)
+    actor, critic = multiagent_mlp_actor_critic(env)["agent"]
+    collector = Collector(env, actor, frames_per_batch=60, total_frames=60)
+    batch = next(iter(collector))
+    collector.shutdown()
+    mask = batch["agent", "mask"]
+    # agents really leave mid-episode: some slots are masked while the others still act
+    assert (~mask).any() and (~mask & mask.any(-1, keepdim=True)).any()
+
+    # an agent's episode ends once, when it leaves (or the episode is truncated); TorchRL keeps
+    # a gone agent "done" at every step, which must not count as more episodes
+    ended = len(EpisodeReturns(("agent", "reward")).update(batch))
+    resets = int(batch["next", "done"].sum())  # whole episodes (every agent gone)
+    n_agents = mask.shape[-1]
+    assert n_agents * resets <= ended <= n_agents * (resets + 1), (ended, resets)
+
+    # masked entries contribute nothing: garbage there leaves every loss term unchanged ...
+    loss = A3CLoss(actor, critic, group="agent")
+    clean = loss(batch.clone())
+    dirty = loss(_garble(batch, ~mask))
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(dirty[key], clean[key], msg=key)
+    # ... while the same garbage in one valid entry, or without the mask, changes them
+    one = torch.zeros_like(mask)
+    one[mask.nonzero()[0].unbind()] = True
+    assert not torch.isclose(loss(_garble(batch, one))["loss_critic"], clean["loss_critic"])
+    loss.loss_mask_key = None
+    assert not torch.isclose(loss(_garble(batch, ~mask))["loss_critic"], clean["loss_critic"])
+
+    # A3C through the plugin learns the task: stepping forward is the only way out
+    config = A3CConfig(num_workers=2, n_steps=5, total_frames=600, log_interval=0.2, seed=0)
+    trainer = A3C(leaving_agents, multiagent_mlp_actor_critic, config, progress=False,
+                  logger=None)
+    before = _forward_probability(trainer.global_nets["agent"].actor, env)
+    result = trainer.train()
+    after = _forward_probability(trainer.global_nets["agent"].actor, env)
     assert result.updates > 0 and result.episodes > 0
+    assert (before - 0.5).abs().max() < 0.1 and (after > FORWARD).all(), (before, after)
+
+
+# Forward probability at the start of an episode after 600 frames: 0.97-0.99 on seeds 0-5
+# (from 0.47-0.51 untrained; 4-13 s on 2 shared cores).
+FORWARD = 0.9
 
 
 # Random policy: about -0.34 per agent and episode. Seeds 0-2 reached 1.33-1.57 with this budget

@@ -1,12 +1,16 @@
-"""The shipped pretrained roundabout model loads safely and drives safely."""
+"""The shipped pretrained roundabout model loads safely and drives better than trivial drivers."""
 
 from __future__ import annotations
 
+import math
+
 import torch
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
 
 from microtraffic import recipes
 from microtraffic.a3c import load_checkpoint
+from microtraffic.agents import IDMParams, IDMPolicy
 from microtraffic.cli import _load_actors, main
 from microtraffic.eval import traffic_metrics
 from microtraffic.pretrained import pretrained_path
@@ -20,21 +24,117 @@ def test_pretrained_model_is_small_plain_data():
     assert data["optimizers"] == {}
 
 
+class _Constant(nn.Module):
+    """Every car takes action ``index`` (of the typology's brake / keep / accelerate)."""
+
+    def __init__(self, index: int) -> None:
+        super().__init__()
+        self.index = index
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.full(observation.shape[:-1], self.index, dtype=torch.long)
+
+
+class _Uniform(nn.Module):
+    """Every car draws its action uniformly at random."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.randint(0, self.n, observation.shape[:-1])
+
+
+def _car_policy(module: nn.Module) -> TensorDictModule:
+    return TensorDictModule(module, in_keys=[("car", "observation")],
+                            out_keys=[("car", "action")])
+
+
+def _env(data, seed=11, num_envs=8):
+    spec = {**data["meta"]["env"],
+            "kwargs": {**data["meta"]["env"]["kwargs"], "num_envs": num_envs, "seed": seed}}
+    return recipes.env_factory({"env": spec})()
+
+
+def _measure(data, make_policy, steps=400):
+    """Traffic metrics of the policy ``make_policy(env)`` on a fresh, equally seeded env."""
+    env = _env(data)
+    policy = make_policy(env)
+    torch.manual_seed(0)  # the style transform draws its generator's seed from it
+    return traffic_metrics(env, policy, steps=steps)["car"]
+
+
 def test_pretrained_drivers_mostly_arrive():
+    """More of them arrive than under any constant action or random actions, with few crashes
+    (within a stated bound of IDM's) and more arrivals than IDM."""
     data = load_checkpoint(pretrained_path())
-    spec = {**data["meta"]["env"], "kwargs": {**data["meta"]["env"]["kwargs"], "num_envs": 8,
-                                              "seed": 11}}
-    env = recipes.env_factory({"env": spec})()
-    actors = _load_actors(data, env)
-    torch.manual_seed(0)
-    m = traffic_metrics(env, TensorDictSequential(*actors.values()), steps=400)["car"]
-    assert m.ended > 50
-    assert m.positive_ratio >= POSITIVE, m.to_dict()
+    learned = _measure(data, lambda env: TensorDictSequential(*_load_actors(data, env).values()))
+    n_actions = _env(data).full_action_spec["car", "action"].space.n
+    assert n_actions == 3  # brake, keep, accelerate
+    trivial = {f"always action {a}": _measure(data, lambda env, a=a: _car_policy(_Constant(a)))
+               for a in range(n_actions)}
+    trivial["uniform random"] = _measure(data, lambda env: _car_policy(_Uniform(n_actions)))
+    idm = _measure(data, lambda env: IDMPolicy(env.base_env,
+                                                IDMParams.from_style(aggressiveness=0.5)))
+    assert learned.ended > 300 and all(m.ended > 30 for m in trivial.values())
+    best = max(trivial, key=lambda k: trivial[k].positive_ratio)
+    report = {"learned": learned.to_dict(), "best trivial": (best, trivial[best].to_dict()),
+              "idm": idm.to_dict()}
+    assert learned.positive_ratio >= POSITIVE, report
+    assert learned.positive_ratio >= trivial[best].positive_ratio + MARGIN, report
+    assert learned.crash_ratio <= MAX_CRASH, report
+    assert learned.crash_ratio <= idm.crash_ratio + CRASH_OVER_IDM, report
+    # and it moves more vehicles through the roundabout than IDM does
+    assert learned.arrived > idm.arrived, report
+
+
+# Measured on 8 roundabouts x 400 decisions, seeds 0-9 and 11-13 (the mode of the policy):
+# learned positive 0.987-1.000, crashes 0-1.3 % (0-6 of 446-462 ended), 444-462 arrived;
+# best constant action ("always accelerate") 0.824-0.889 positive with 11-18 % crashes,
+# "always keep" 0.770-0.832, "always brake" 0 (every car times out), uniform random 0.04
+# (seeds 11-13); IDM 1.000 positive, 0 crashes, 412-425 arrived. The smallest gap between the
+# learned and the best constant action: 0.107 (seed 4). Seed 11 here: 1.000, 0 crashes.
+POSITIVE = 0.97
+MARGIN = 0.08
+MAX_CRASH = 0.02
+CRASH_OVER_IDM = 0.02
+
+
+def _parse_metrics(line: str) -> dict[str, float]:
+    """``"car: ended 120, arrived 119, ..., positive_ratio 0.992, ..."`` -> a dict."""
+    group, _, rest = line.partition(": ")
+    assert group == "car", line
+    return {k: float(v) for k, v in (item.split(" ") for item in rest.split(", "))}
 
 
 def test_cli_evaluates_the_pretrained_model(capsys):
-    assert main(["evaluate", "--pretrained", "--steps", "100", "--num-envs", "4"]) == 0
-    assert "positive_ratio" in capsys.readouterr().out
+    seed, steps, num_envs = 5, 120, 4
+    assert main(["evaluate", "--pretrained", "--steps", str(steps), "--num-envs", str(num_envs),
+                 "--seed", str(seed)]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("car: ")]
+    assert len(lines) == 1, lines
+    printed = _parse_metrics(lines[0])
 
+    def direct(seed: int) -> dict[str, float]:
+        # what ``cmd_evaluate`` does: global seed, env, env seed, nets, then the mode's metrics
+        data = load_checkpoint(pretrained_path())
+        torch.manual_seed(seed)
+        spec = {**data["meta"]["env"],
+                "kwargs": {**data["meta"]["env"]["kwargs"], "num_envs": num_envs}}
+        env = recipes.env_factory({"env": spec})()
+        env.set_seed(seed)
+        policy = TensorDictSequential(*_load_actors(data, env).values())
+        return traffic_metrics(env, policy, steps)["car"].to_dict()
 
-POSITIVE = 0.97  # the shipped model: 0.996-1.0 on seeds 11-13 (docs/pretrained.md)
+    expected = direct(seed)
+    assert set(printed) == set(expected)
+    assert expected["ended"] > 10
+    for key, value in expected.items():
+        if isinstance(value, float) and math.isnan(value):
+            assert math.isnan(printed[key]), key
+        else:  # printed with three decimals
+            assert math.isclose(printed[key], value, abs_tol=5e-4), (key, printed[key], value)
+    # the figures depend on the seed, so the match above is not a coincidence of seeds
+    other = direct(seed + 1)
+    assert (other["ended"], other["arrived"]) != (expected["ended"], expected["arrived"])

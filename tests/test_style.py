@@ -50,7 +50,8 @@ def test_resampled_exactly_at_spawns_and_fixed_for_a_life(rollout):
 def test_style_is_appended_to_the_observation(rollout):
     _, r = rollout
     obs = r["car", "observation"]
-    mask = r["car", "mask"]
+    # shown wherever a vehicle is: valid slots, and vehicles in their last step (done)
+    mask = r["car", "mask"] | r["car", "done"].squeeze(-1)
     shown = obs[..., -2:]
     a = r["car", "style", "aggressiveness"].squeeze(-1)
     v = r["car", "style", "target_speed"].squeeze(-1)
@@ -65,16 +66,16 @@ def test_reward_is_the_documented_formula(rollout):
     t = nxt["reward_terms"]
     a = r["car", "style", "aggressiveness"]  # the style the acting vehicle had
     v_star = r["car", "style", "target_speed"]
-    valid = nxt["mask"][..., None]
+    acted = r["car", "mask"][..., None]  # the vehicles that drove in the step
     speed = -((nxt["info", "speed"] - v_star).abs() / v_star).clamp(max=1.0)
-    speed = torch.where(valid, speed, torch.zeros_like(speed))
+    speed = torch.where(acted, speed, torch.zeros_like(speed))
     w = DEFAULT_WEIGHTS
     expected = (w["goal"] * t["goal"] + w["crash"] * t["crash"]
                 + (1 - a) * (w["danger"] * t["danger"]
                              + w["yield_violation"] * t["yield_violation"])
                 + w["indecision"] * t["indecision"] + w["speed"] * speed)
     torch.testing.assert_close(nxt["reward"], expected)
-    assert (nxt["reward"][~valid] == 0).all()
+    assert (nxt["reward"][~acted] == 0).all()
     assert t["crash"].abs().sum() > 0  # the rollout did exercise a crash term
 
 

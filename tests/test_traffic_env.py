@@ -7,7 +7,7 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from microtraffic import envs, plugins
-from microtraffic.agents import CAR, IDMPolicy, Typology
+from microtraffic.agents import CAR, IDMParams, IDMPolicy, Typology, idm_accel
 from microtraffic.envs.traffic import TrafficEnv, make_roundabout
 from microtraffic.sim import NEUTRAL_WEIGHTS, REWARD_TERMS, VehicleParams
 
@@ -40,22 +40,25 @@ def lifecycle_rollout(steps=400, **kw):
 def test_masks_is_init_and_refills_stay_consistent_over_long_runs():
     env, td = lifecycle_rollout()
     root, nxt = td["car"], td["next", "car"]
-    mask, done = root["mask"], root["done"][..., 0]
+    mask = root["mask"]
     n_mask, n_done, n_init = nxt["mask"], nxt["done"][..., 0], nxt["is_init"][..., 0]
-    # a vehicle that did not end keeps its slot for one more transition
-    assert (n_mask[mask & ~done]).all()
-    # after its last transition the slot is empty for at least one step
-    assert not n_mask[done].any()
-    # a new vehicle only appears in a slot that was empty
+    # a valid transition is a vehicle's: it either goes on (valid next) or ends in it (done);
+    # no valid transition leads into an empty slot without an end (a phantom transition)
+    assert (n_mask[mask & ~n_done]).all()
+    # the validity ends with the vehicle: the root step after its end is masked (the world
+    # refills a slot two steps after its vehicle ended at the earliest)
+    assert not n_mask[n_done].any()
+    assert not (n_init & n_done).any()
+    # a new vehicle only appears in a slot that was empty, and is valid at once
     assert not (n_init & mask).any()
     assert (n_mask[n_init]).all()
-    # done only where a vehicle is, and the slot refills (vehicles come and go)
-    assert not (n_done & ~n_mask).any()
+    # done only for a vehicle that drove in the transition, and slots refill
+    assert not (n_done & ~mask).any()
     assert int(n_done.sum()) > 20 and int(n_init.sum()) > 20
     # consecutive steps chain: root at t + 1 is next at t
     assert torch.equal(nxt["mask"][:, :-1], root["mask"][:, 1:])
-    # empty slots are zeros with no reward and no done
-    empty = ~n_mask
+    # empty slots (no vehicle, none ending) are zeros with no reward
+    empty = ~n_mask & ~n_done
     assert nxt["observation"][empty].abs().sum() == 0
     assert nxt["reward"][empty].abs().sum() == 0
     # the reward is the documented neutral combination of the terms
@@ -98,13 +101,41 @@ def test_random_actions_with_a_collector():
 
 
 def test_background_traffic_is_driven_by_idm_and_not_exposed():
+    # a background driver other than the default, so the env must use the one it was given
+    driver = IDMParams.from_style(aggressiveness=0.8)
     env = envs.make("roundabout", num_envs=4, typologies={"car": 3}, background={"car": 5},
-                    seed=2, density=0.6)
-    assert env.action_spec["car", "action"].shape == (4, 3)
-    env.rollout(200, IDMPolicy(env), break_when_any_done=False)
+                    background_driver=driver, seed=2, density=0.6)
+    assert env.action_spec["car", "action"].shape == (4, 3)  # background slots not exposed
     w = env.world
     assert w.N == 8
-    assert w.active[:, 3:].any()
+    bg = slice(3, w.N)
+
+    def applied(params):
+        """IDM's acceleration in the current state as the world applies it: within the
+        vehicle's limits and keeping its speed in [0, max_speed]."""
+        a = idm_accel(w.interaction, w.v, w.target_speed, w.length, params)
+        a = torch.minimum(torch.maximum(a, -w.max_brake), w.max_accel)
+        v = torch.minimum((w.v + a * w.dt).clamp_min(0.0), w.max_speed)
+        return ((v - w.v) / w.dt)[:, bg]
+
+    td = env.reset()
+    wanted, wanted_default, got = [], [], []
+    for _ in range(200):
+        td["car", "action"] = torch.full((4, 3), 2)  # learners always accelerate
+        moving = (w.active & ~w.ending)[:, bg]
+        wanted.append(applied(driver)[moving])
+        wanted_default.append(applied(IDMParams())[moving])
+        _, td = env.step_and_maybe_reset(td)
+        got.append(w.accel[:, bg][moving])
+    wanted, wanted_default, got = torch.cat(wanted), torch.cat(wanted_default), torch.cat(got)
+    # measured: 3250 vehicle-steps, 184 below -1 m/s^2, 782 above 0.5 m/s^2, and the default
+    # driver's accelerations off by up to 6.6 m/s^2 (0.45 on average)
+    assert got.numel() > 2000
+    torch.testing.assert_close(got, wanted, atol=1e-5, rtol=0)
+    # not a constant: background cars brake and accelerate, unlike the learners here
+    assert (got < -1.0).sum() > 50 and (got > 0.5).sum() > 50
+    # and the given driver, not the default one
+    assert (wanted_default - got).abs().max() > 1.0
 
 
 def test_two_typologies_become_two_groups():

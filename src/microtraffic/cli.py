@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import ast
+import signal
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +58,33 @@ def _weight(text: str) -> tuple[str, float]:
     return key, value
 
 
+# train flags that set an A3CConfig field: flag dest -> (field, default of a fresh run).
+# Their argparse default is None, so a resumed run can tell an explicit flag from a default.
+HYPER: dict[str, tuple[str, Any]] = {
+    "workers": ("num_workers", 2),
+    "n_steps": ("n_steps", 5),
+    "gamma": ("gamma", 0.99),
+    "lr": ("lr", 1e-3),
+    "optimizer": ("optimizer", "adam"),
+    "max_grad_norm": ("max_grad_norm", 0.5),
+    "entropy_coeff": ("entropy_coeff", 0.01),
+    "critic_coeff": ("critic_coeff", 0.5),
+    "reduction": ("reduction", "mean"),
+    "update": ("update", "n_steps"),
+    "seed": ("seed", 0),
+    "return_window": ("return_window", 100),
+    "checkpoint_interval": ("checkpoint_interval", 60.0),
+    "max_bad_updates": ("max_bad_updates", 10),
+}
+NETS_FLAGS: dict[str, tuple[str, Any]] = {  # flag dest -> (recipe["nets"] key, default)
+    "nets": ("factory", "auto"),
+    "hidden": ("hidden", [64, 64]),
+    "activation": ("activation", "tanh"),
+    "independent_params": ("share_params", True),
+}
+DEFAULT_FRAMES = 100_000
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="microtraffic", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -64,44 +93,65 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("env", help="env plugin name, e.g. gym, roundabout, vmas")
     t.add_argument("env_kwargs", nargs="*", type=_kv, metavar="KEY=VALUE",
                    help="keyword arguments of the env factory, e.g. id=CartPole-v1 num_envs=8")
-    t.add_argument("--workers", type=int, default=2)
-    t.add_argument("--n-steps", type=int, default=5)
-    t.add_argument("--gamma", type=float, default=0.99)
-    t.add_argument("--lr", type=float, default=1e-3)
-    t.add_argument("--optimizer", default="adam")
-    t.add_argument("--max-grad-norm", type=float, default=0.5)
-    t.add_argument("--entropy-coeff", type=float, default=0.01)
-    t.add_argument("--critic-coeff", type=float, default=0.5)
-    t.add_argument("--update", default="n_steps", help="n_steps (A3C) or episode (Delayed A3C)")
-    t.add_argument("--frames", type=int, default=None, help="frame budget")
+    h = t.add_argument_group("A3C options (defaults in brackets; a resumed run keeps its own)")
+    h.add_argument("--workers", type=int, help="worker processes, one per core [2]")
+    h.add_argument("--n-steps", type=int, help="steps per segment before a push [5]")
+    h.add_argument("--gamma", type=float, help="discount per decision [0.99]")
+    h.add_argument("--lr", type=float, help="learning rate of the shared optimiser [1e-3]")
+    h.add_argument("--optimizer", choices=("adam", "rmsprop"),
+                   help="shared optimiser: adam or rmsprop (the A3C paper's) [adam]")
+    h.add_argument("--max-grad-norm", type=float,
+                   help="clip each push's gradient to this norm [0.5]")
+    h.add_argument("--entropy-coeff", type=float, help="weight of the entropy bonus [0.01]")
+    h.add_argument("--critic-coeff", type=float, help="weight of the critic loss [0.5]")
+    h.add_argument("--reduction", choices=("mean", "sum"),
+                   help="a segment's losses averaged, or summed as Algorithm 4 does [mean]")
+    h.add_argument("--preset", choices=("paper",),
+                   help="paper: Algorithm 4 to the letter (summed losses, critic weight 1, no "
+                        "entropy bonus, no clipping, shared RMSprop, lr 7e-4); explicit flags "
+                        "still override")
+    h.add_argument("--update", choices=("n_steps", "episode"),
+                   help="push every n steps (A3C) or once per episode (Delayed A3C) [n_steps]")
+    h.add_argument("--seed", type=int, help="seed of the initial weights, workers and envs [0]")
+    h.add_argument("--return-window", type=int,
+                   help="episodes in the recent-return average (progress, logs) [100]")
+    h.add_argument("--checkpoint-interval", type=float, metavar="SECONDS",
+                   help="seconds between periodic checkpoints [60]")
+    h.add_argument("--max-bad-updates", type=int,
+                   help="non-finite updates of a group in a row before the run stops [10]")
+    t.add_argument("--frames", type=int, default=None,
+                   help=f"frame budget (lane-steps) [{DEFAULT_FRAMES:,} if no --seconds]")
     t.add_argument("--seconds", type=float, default=None, help="wall-clock budget")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--return-window", type=int, default=100,
-                   help="episodes in the recent-return average (progress bar, logs)")
-    t.add_argument("--nets", default="auto", choices=NETS)
-    t.add_argument("--hidden", type=_hidden, default=(64, 64))
-    t.add_argument("--activation", default="tanh")
-    t.add_argument("--independent-params", action="store_true",
+    n = t.add_argument_group("nets")
+    n.add_argument("--nets", choices=NETS, help="nets factory [auto]")
+    n.add_argument("--hidden", type=_hidden, help="hidden layer sizes, e.g. 64,64 [64,64]")
+    n.add_argument("--activation", help="tanh, relu or elu [tanh]")
+    n.add_argument("--independent-params", action="store_const", const=True,
                    help="one set of parameters per agent instead of one per group")
-    t.add_argument("--style", action="store_true",
+    s = t.add_argument_group("driving styles")
+    s.add_argument("--style", action="store_true",
                    help="condition drivers on a sampled driving style (the 'style' transform)")
-    t.add_argument("--style-range", type=_range, action="append", default=[],
+    s.add_argument("--style-range", type=_range, action="append", default=[],
                    metavar="KEY=LOW,HIGH", help="training range of a style key")
-    t.add_argument("--style-weight", type=_weight, action="append", default=[],
+    s.add_argument("--style-weight", type=_weight, action="append", default=[],
                    metavar="TERM=WEIGHT", help="weight of a reward term in the style reward")
-    t.add_argument("--out", type=Path, default=None, help="output folder (default runs/ENV)")
-    t.add_argument("--logger", default="csv", help="csv, tensorboard, wandb or none")
-    t.add_argument("--resume", type=Path, default=None, help="checkpoint to continue from")
-    t.add_argument("--no-progress", action="store_true")
+    t.add_argument("--out", type=Path, default=None, help="output folder [runs/ENV]")
+    t.add_argument("--logger", default="csv", choices=("csv", "tensorboard", "wandb", "none"),
+                   help="TorchRL logger for the training curves [csv]")
+    t.add_argument("--resume", type=Path, default=None,
+                   help="checkpoint to continue from: its recipe and options are kept, "
+                        "explicit A3C flags override them")
+    t.add_argument("--no-progress", action="store_true", help="no progress bar or lines")
 
     e = sub.add_parser("evaluate", help="evaluate a checkpoint")
-    e.add_argument("checkpoint", type=Path, nargs="?", default=None)
+    e.add_argument("checkpoint", type=Path, nargs="?", default=None,
+                   help="a checkpoint written by microtraffic train")
     e.add_argument("--pretrained", action="store_true",
                    help="evaluate the pretrained roundabout model shipped with the package")
     e.add_argument("--episodes", type=int, default=20, help="episodes (single-agent envs)")
     e.add_argument("--steps", type=int, default=1000, help="world steps (traffic envs)")
     e.add_argument("--num-envs", type=int, default=None, help="lanes for traffic evaluation")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=int, default=0, help="seed of the evaluation envs and policy")
     e.add_argument("--stochastic", action="store_true",
                    help="sample actions instead of taking the mode of the policy")
     e.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
@@ -114,32 +164,88 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    from microtraffic import recipes
-    from microtraffic.a3c import A3C, A3CConfig, load_checkpoint
-
+def _recipe_from_flags(args: argparse.Namespace) -> dict[str, Any]:
     transforms: list[list[Any]] = []
     if args.style or args.style_range or args.style_weight:
         style: dict[str, Any] = {"ranges": dict(args.style_range)}
         if args.style_weight:
             style["weights"] = dict(args.style_weight)
         transforms.append(["style", style])
-    recipe = {
-        "env": {"name": args.env, "kwargs": dict(args.env_kwargs), "transforms": transforms},
-        "nets": {"factory": args.nets, "hidden": list(args.hidden),
-                 "activation": args.activation, "share_params": not args.independent_params},
-    }
+    nets = {key: default for key, default in NETS_FLAGS.values()}
+    for dest, (key, _) in NETS_FLAGS.items():
+        value = getattr(args, dest)
+        if value is not None:
+            nets[key] = list(value) if dest == "hidden" else (
+                not value if dest == "independent_params" else value)
+    return {"env": {"name": args.env, "kwargs": dict(args.env_kwargs), "transforms": transforms},
+            "nets": nets}
+
+
+def _check_resume_recipe(args: argparse.Namespace, saved: dict[str, Any],
+                         asked: dict[str, Any]) -> None:
+    """A resumed run trains what the checkpoint trained: say where the command line differs."""
+    where = f"--resume {args.resume}"
+    env = saved.get("env", {})
+    if args.env != env.get("name"):
+        raise ValueError(f"{where} was trained on env {env.get('name')!r}, not {args.env!r}")
+    kwargs = env.get("kwargs", {})
+    for key, value in asked["env"]["kwargs"].items():
+        if key not in kwargs or kwargs[key] != value:
+            was = repr(kwargs[key]) if key in kwargs else "not set"
+            raise ValueError(f"{where}: env option {key}={value!r} differs from the "
+                             f"checkpoint's ({key} {was}); drop it to resume")
+    if asked["env"]["transforms"] and asked["env"]["transforms"] != env.get("transforms"):
+        raise ValueError(f"{where}: style flags ask for transforms {asked['env']['transforms']}, "
+                         f"the checkpoint trained with {env.get('transforms')}; drop them")
+    for dest, (key, _) in NETS_FLAGS.items():
+        if getattr(args, dest) is not None and asked["nets"][key] != saved["nets"].get(key):
+            raise ValueError(f"{where}: --{dest.replace('_', '-')} asks for nets {key}="
+                             f"{asked['nets'][key]!r}, the checkpoint has "
+                             f"{saved['nets'].get(key)!r}; drop it to resume")
+
+
+def _config(args: argparse.Namespace, saved: dict[str, Any] | None) -> Any:
+    """The run's A3CConfig: a fresh run's from flags and defaults; a resumed run's from the
+    checkpoint, with explicit flags overriding (each override is printed)."""
+    from microtraffic.a3c import A3CConfig
+    from microtraffic.a3c.config import PAPER_PRESET
+
+    explicit = {field: getattr(args, dest) for dest, (field, _) in HYPER.items()
+                if getattr(args, dest) is not None}
+    if saved is None:
+        values = {field: default for field, default in HYPER.values()}
+        if args.preset == "paper":
+            values |= PAPER_PRESET
+        values |= explicit
+        if args.frames is None and args.seconds is None:
+            args.frames = DEFAULT_FRAMES
+        return A3CConfig(**values, total_frames=args.frames, max_seconds=args.seconds)
+    if args.preset is not None:
+        raise ValueError("--preset applies to a fresh run; a resumed run keeps its options "
+                         "(override single ones with their flags)")
+    values = dict(saved) | explicit
+    for field, value in explicit.items():
+        if saved.get(field) != value:
+            print(f"resume: {field} {saved.get(field)!r} -> {value!r} (command line)")
+    if args.frames is not None or args.seconds is not None:
+        values["total_frames"], values["max_seconds"] = args.frames, args.seconds
+    return A3CConfig.from_dict(values)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from microtraffic import recipes
+    from microtraffic.a3c import A3C, load_checkpoint
+
+    recipe = _recipe_from_flags(args)
+    saved_config = None
     if args.resume is not None:
-        recipe = load_checkpoint(args.resume)["meta"]
-    if args.frames is None and args.seconds is None:
-        args.frames = 100_000
-    config = A3CConfig(
-        num_workers=args.workers, n_steps=args.n_steps, gamma=args.gamma, lr=args.lr,
-        optimizer=args.optimizer, max_grad_norm=args.max_grad_norm,
-        entropy_coeff=args.entropy_coeff, critic_coeff=args.critic_coeff, update=args.update,
-        total_frames=args.frames, max_seconds=args.seconds, seed=args.seed,
-        return_window=args.return_window,
-    )
+        data = load_checkpoint(args.resume)
+        if "env" not in data["meta"] or "nets" not in data["meta"]:
+            raise ValueError(f"--resume {args.resume} holds no env/nets recipe (it was not "
+                             "written by microtraffic train); resume it from Python instead")
+        _check_resume_recipe(args, data["meta"], recipe)
+        recipe, saved_config = data["meta"], data["config"]
+    config = _config(args, saved_config)
     out = args.out if args.out is not None else Path("runs") / args.env
     trainer = A3C(recipes.env_factory(recipe), recipes.nets_factory(recipe), config,
                   output_dir=out, meta=recipe,
@@ -148,15 +254,20 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.resume is not None:
         trainer.load(args.resume)
     result = trainer.train()
-    state = "interrupted" if result.interrupted else "done"
+    state = "done"
+    if result.stop_signal is not None:
+        state = f"stopped by {signal.Signals(result.stop_signal).name}"
     print(f"{state}: {result.frames} frames, {result.updates} updates, {result.episodes} "
           f"episodes in {result.seconds:.1f} s; recent return {result.recent_return:.3f}")
+    if result.bad_updates:
+        print(f"skipped non-finite updates: {result.bad_updates}")
     print(f"checkpoint: {result.checkpoint}")
-    return 130 if result.interrupted else 0
+    return 0 if result.stop_signal is None else 128 + result.stop_signal
 
 
 def _load_actors(data: dict[str, Any], env: Any) -> dict[str, Any]:
     from microtraffic import recipes
+    from microtraffic.a3c.checkpoint import load_nets
     from microtraffic.a3c.sync import ActorCritic
     from microtraffic.a3c.worker import as_learner_nets
 
@@ -165,7 +276,7 @@ def _load_actors(data: dict[str, Any], env: Any) -> dict[str, Any]:
         raise ValueError(f"checkpoint nets {sorted(data['nets'])} do not match the env's "
                          f"groups {sorted(nets)}")
     for key, (actor, critic) in nets.items():
-        ActorCritic(actor, critic).load_state_dict(data["nets"][key])
+        load_nets(ActorCritic(actor, critic), data["nets"][key], f"nets of {key or 'the policy'!r}")
     return {key: actor for key, (actor, _) in nets.items()}
 
 
@@ -218,19 +329,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str, Any],
                   actors: dict[str, Any], env: Any) -> int:
     from microtraffic.eval.report import summary_table, write_report
-    from microtraffic.eval.sweep import check_sweep, parse_sweep, style_sweep
+    from microtraffic.eval.sweep import (
+        StyleExtrapolationWarning,
+        check_sweep_values,
+        parse_sweep,
+        style_sweep,
+        trained_ranges,
+    )
 
     sweeps = [parse_sweep(s) for s in args.sweep]
-    for key, _ in sweeps:
-        check_sweep(spec, key)  # fail before any long run
+    for key, values in sweeps:  # fail (or warn) before any long run
+        for message in check_sweep_values(spec, key, values):
+            print(f"microtraffic evaluate: warning: {message}", file=sys.stderr)
+    ranges = trained_ranges(spec)
     group = next(iter(actors))
     num_envs = spec["kwargs"].get("num_envs", 1)
     results: dict[str, dict[str, Any]] = {}
     for key, values in sweeps:
-        results[key] = {"learned": style_sweep(spec, list(actors.values()), key, values,
-                                               steps=args.steps, num_envs=num_envs,
-                                               seed=args.seed,
-                                               deterministic=not args.stochastic)}
+        with warnings.catch_warnings():  # extrapolation was reported above
+            warnings.simplefilter("ignore", StyleExtrapolationWarning)
+            learned = style_sweep(spec, list(actors.values()), key, values, steps=args.steps,
+                                  num_envs=num_envs, seed=args.seed,
+                                  deterministic=not args.stochastic)
+        results[key] = {"learned": learned}
         if not args.no_idm:
             results[key]["idm"] = style_sweep(spec, None, key, values, steps=args.steps,
                                               num_envs=num_envs, seed=args.seed, idm=True)
@@ -240,10 +361,11 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
                                                   "steps": args.steps, "seed": args.seed,
                                                   "actions": "sampled" if args.stochastic
                                                   else "mode",
-                                                  "counters": data["counters"]})
+                                                  "counters": data["counters"]},
+                 trained_ranges=ranges)
     if not args.no_gif:
         _episode_gif(env, list(actors.values()), out / "episode.gif", args.seed)
-    print(summary_table(results, group))
+    print(summary_table(results, group, ranges))
     print(f"report: {out}")
     return 0
 
@@ -263,8 +385,7 @@ def _episode_gif(env: Any, actors: list[Any], path: Path, seed: int) -> None:
 def cmd_plugins(args: argparse.Namespace) -> int:
     rows = [("GROUP", "NAME", "DISTRIBUTION", "VERSION", "STATUS")]
     for info in plugins.list_plugins():
-        rows.append((info.group, info.name, info.distribution, info.version,
-                     "ok" if info.error is None else f"BROKEN: {info.error}"))
+        rows.append((info.group, info.name, info.distribution, info.version, info.status))
     widths = [max(len(r[i]) for r in rows) for i in range(4)]
     for r in rows:
         print("  ".join(c.ljust(w) for c, w in zip(r[:4], widths)) + "  " + r[4])
@@ -274,11 +395,21 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     handler = {"train": cmd_train, "evaluate": cmd_evaluate, "plugins": cmd_plugins}
+    from microtraffic.a3c import WorkerError
+
     try:
         return handler[args.command](args)
-    except (ValueError, FileNotFoundError, plugins.PluginError) as err:
+    except (ValueError, plugins.PluginError) as err:
         print(f"microtraffic {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # a missing file, a full disk, a folder one may not write
+        where = f" {err.filename!r}" if getattr(err, "filename", None) else ""
+        print(f"microtraffic {args.command}: error:{where} {err.strerror or err}",
+              file=sys.stderr)
+        return 2
+    except WorkerError as err:  # the worker's traceback is the useful part
+        print(f"microtraffic {args.command}: a worker failed: {err}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -93,5 +93,5 @@ def test_comfort_weight_is_drawn_at_spawn_and_kept_for_life():
     assert bool((changed <= spawned).all())  # a weight changes only when a vehicle spawns
     assert bool(changed[spawned].float().mean() > 0.9)  # and a new vehicle draws a new one
     shown = run["car", "observation"][..., -1:]
-    mask = run["car", "mask"][..., None]
-    torch.testing.assert_close(shown, torch.where(mask, w / 0.05, torch.zeros_like(w)))
+    present = (run["car", "mask"] | run["car", "done"].squeeze(-1))[..., None]  # a vehicle is there
+    torch.testing.assert_close(shown, torch.where(present, w / 0.05, torch.zeros_like(w)))

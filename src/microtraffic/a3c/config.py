@@ -6,9 +6,13 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from microtraffic.objectives.a3c_loss import CRITIC_COEFF, ENTROPY_COEFF, check_loss_options
 from microtraffic.optim import OPTIMIZERS
 
 UPDATE_MODES = ("n_steps", "episode")
+# A3CConfig.paper(): Algorithm 4 to the letter, plus the A3C paper's shared RMSprop
+PAPER_PRESET: dict[str, Any] = dict(reduction="sum", critic_coeff=1.0, entropy_coeff=0.0,
+                                    max_grad_norm=None, optimizer="rmsprop", lr=7e-4)
 
 
 @dataclass
@@ -21,6 +25,12 @@ class A3CConfig:
     The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
     ``target_return`` stops the run early once the mean return of the last ``return_window``
     training episodes reaches it ("solved").
+
+    An update whose loss or gradient is not finite is never applied (it is counted and
+    logged); ``max_bad_updates`` such updates of one group in a row stop the run with an error.
+    ``seed`` fixes the global nets' initial weights and every worker's RNGs and env seeds:
+    with one worker, two runs with the same seed and frame budget end bit-identical; with
+    several, the order in which their updates interleave is the only difference.
     """
 
     num_workers: int = 2
@@ -30,9 +40,10 @@ class A3CConfig:
     optimizer: str = "adam"
     optimizer_kwargs: dict[str, Any] = field(default_factory=dict)
     max_grad_norm: float | None = 0.5
-    entropy_coeff: float = 0.01
-    critic_coeff: float = 0.5
+    entropy_coeff: float = ENTROPY_COEFF
+    critic_coeff: float = CRITIC_COEFF
     loss_critic_type: str = "l2"
+    reduction: str = "mean"
     update: Literal["n_steps", "episode"] = "n_steps"
     total_frames: int | None = None
     max_seconds: float | None = None
@@ -42,6 +53,7 @@ class A3CConfig:
     checkpoint_interval: float | None = 60.0
     return_window: int = 20
     target_return: float | None = None
+    max_bad_updates: int = 10
 
     def validate(self) -> A3CConfig:
         """Raise ``ValueError`` naming the first bad option; return ``self``."""
@@ -59,8 +71,8 @@ class A3CConfig:
              f"unknown optimiser {self.optimizer!r}; expected one of {sorted(OPTIMIZERS)}")
         need(self.max_grad_norm is None or self.max_grad_norm > 0,
              f"max_grad_norm={self.max_grad_norm!r}; expected a positive number or None")
-        need(self.entropy_coeff >= 0, f"entropy_coeff={self.entropy_coeff!r}; expected >= 0")
-        need(self.critic_coeff >= 0, f"critic_coeff={self.critic_coeff!r}; expected >= 0")
+        check_loss_options(entropy_coeff=self.entropy_coeff, critic_coeff=self.critic_coeff,
+                           loss_critic_type=self.loss_critic_type, reduction=self.reduction)
         need(self.update in UPDATE_MODES,
              f"update={self.update!r}; expected one of {list(UPDATE_MODES)}")
         need(self.total_frames is not None or self.max_seconds is not None,
@@ -70,7 +82,21 @@ class A3CConfig:
         need(self.max_seconds is None or self.max_seconds > 0,
              f"max_seconds={self.max_seconds!r}; expected a positive number or None")
         need(self.return_window > 0, f"return_window={self.return_window!r}; expected > 0")
+        need(self.checkpoint_interval is None or self.checkpoint_interval > 0,
+             f"checkpoint_interval={self.checkpoint_interval!r}; expected seconds > 0 or None")
+        need(self.log_interval > 0, f"log_interval={self.log_interval!r}; expected seconds > 0")
+        need(isinstance(self.max_bad_updates, int) and self.max_bad_updates > 0,
+             f"max_bad_updates={self.max_bad_updates!r}; expected a positive integer")
+        need(isinstance(self.seed, int), f"seed={self.seed!r}; expected an integer")
         return self
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> A3CConfig:
+        """Algorithm 4 to the letter: the losses of a segment summed (its gradient
+        accumulation, lines 21-22), both weighted 1, no entropy bonus, no gradient clipping,
+        and the A3C paper's shared RMSprop (decay 0.99). ``overrides`` set anything else
+        (budget, workers, n_steps, lr, ...)."""
+        return cls(**(PAPER_PRESET | overrides))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form, safe for ``torch.load(weights_only=True)``."""

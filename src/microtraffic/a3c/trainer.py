@@ -1,17 +1,24 @@
 """The A3C orchestrator: global nets, shared optimisers, worker processes, budget, logs.
 
-The parent process builds the global nets once (from the same factories the workers use),
-moves them and the optimiser statistics to shared memory, spawns ``num_workers`` processes of
-:func:`~microtraffic.a3c.worker.run_worker`, and then only watches: it stops the run when the
-budget is spent, logs through a TorchRL logger, draws a progress bar, writes checkpoints, and
-turns a worker crash into a :class:`WorkerError` carrying the worker's traceback.
+The parent process builds the global nets once (seeded, from the same factories the workers
+use), moves them and the optimiser statistics to shared memory, spawns ``num_workers``
+processes of :func:`~microtraffic.a3c.worker.run_worker`, and then only watches: it stops the
+run when the budget is spent or a stop signal arrives, logs through a TorchRL logger, shows
+progress, writes checkpoints, and turns a worker failure into a :class:`WorkerError` carrying
+the worker's traceback (after saving the global nets, which are never poisoned: non-finite
+updates are not applied).
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import pickle
 import queue as queue_mod
+import signal
+import sys
+import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -23,15 +30,21 @@ import torch
 import torch.multiprocessing as mp
 from torchrl.envs import EnvBase
 
-from microtraffic.a3c.checkpoint import load_checkpoint, save_checkpoint
+from microtraffic.a3c.checkpoint import load_checkpoint, load_nets, save_checkpoint
 from microtraffic.a3c.config import A3CConfig
+from microtraffic.a3c.messages import Failed, Finished, Message, Progress
+from microtraffic.a3c.progress import make_progress
 from microtraffic.a3c.sync import ActorCritic
-from microtraffic.a3c.worker import Shared, as_learner_nets, run_worker
+from microtraffic.a3c.worker import SINGLE, Shared, as_learner_nets, run_worker
 from microtraffic.optim import make_shared_optimizer
 
-__all__ = ["A3C", "TrainResult", "WorkerError"]
+__all__ = ["A3C", "TrainResult", "WorkerError", "LOGGERS", "STOP_SIGNALS"]
 
-_JOIN_TIMEOUT = 10.0
+_JOIN_TIMEOUT = 10.0  # seconds the workers get to finish their segment once told to stop
+LOGGERS = ("csv", "tensorboard", "wandb")
+_LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb"}
+STOP_SIGNALS = tuple(getattr(signal, s) for s in ("SIGINT", "SIGTERM", "SIGHUP")
+                     if hasattr(signal, s))
 
 
 class WorkerError(RuntimeError):
@@ -49,9 +62,11 @@ class TrainResult:
     returns: list[float] = field(default_factory=list)
     group_returns: dict[str, list[float]] = field(default_factory=dict)
     interrupted: bool = False
+    stop_signal: int | None = None  # the signal that stopped the run (SIGINT, SIGTERM, ...)
     checkpoint: Path | None = None
     worker_updates: dict[int, int] = field(default_factory=dict)
     worker_spans: dict[int, tuple[float, float]] = field(default_factory=dict)
+    bad_updates: dict[str, int] = field(default_factory=dict)  # skipped non-finite, per group
     solved_at: tuple[int, float] | None = None  # (frames, seconds) when target_return was met
 
     @property
@@ -70,6 +85,90 @@ def _check_picklable(name: str, obj: Any) -> None:
         ) from err
 
 
+def _check_logger(logger: str | None) -> None:
+    if logger is None:
+        return
+    if logger not in LOGGERS:
+        raise ValueError(f"unknown logger {logger!r}; expected one of {list(LOGGERS)} or None")
+    package = _LOGGER_PACKAGES.get(logger)
+    if package is not None:
+        import importlib.util
+
+        if importlib.util.find_spec(package) is None:
+            raise ValueError(f"logger {logger!r} needs the {package!r} package: "
+                             f"pip install 'microtraffic[{logger}]'")
+
+
+class _StopSignals:
+    """SIGINT, SIGTERM and SIGHUP ask the run to stop (workers finish their segment, then a
+    checkpoint) instead of killing it; a second signal changes nothing, so it cannot lose the
+    checkpoint. Installed only from the main thread (Python's rule for signal handlers)."""
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        name = signal.Signals(signum).name
+        if self.received is None:
+            self.received = signum
+            sys.stderr.write(f"\n{name}: stopping after the current segment, then saving\n")
+        else:
+            sys.stderr.write(f"\n{name}: already stopping; the checkpoint is being written\n")
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+@dataclass
+class _Watch:
+    """What the parent learns from the workers' messages during one run."""
+
+    return_window: int
+    window: deque[float] = field(init=False)  # every group's latest episodes
+    windows: dict[str, deque[float]] = field(default_factory=dict)  # per group
+    losses: dict[int, dict[str, float]] = field(default_factory=dict)  # latest, per worker
+    worker_updates: dict[int, int] = field(default_factory=dict)
+    worker_spans: dict[int, tuple[float, float]] = field(default_factory=dict)
+    bad_updates: dict[str, int] = field(default_factory=dict)
+    episodes: int = 0
+    finished: set[int] = field(default_factory=set)
+    errors: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.window = deque(maxlen=self.return_window)
+
+    def receive(self, msg: Message) -> None:
+        progress = msg if isinstance(msg, Progress) else msg.progress
+        rank = progress.rank
+        for group, rets in progress.returns.items():
+            self.window.extend(rets)
+            self.windows.setdefault(group, deque(maxlen=self.return_window)).extend(rets)
+            self.episodes += len(rets)
+        self.worker_updates[rank] = self.worker_updates.get(rank, 0) + progress.updates
+        for group, n in progress.bad_updates.items():
+            self.bad_updates[group] = self.bad_updates.get(group, 0) + n
+        if progress.losses:
+            self.losses[rank] = progress.losses
+        if progress.first_update is not None and progress.last_update is not None:
+            self.worker_spans[rank] = (progress.first_update, progress.last_update)
+        if isinstance(msg, Finished):
+            self.finished.add(rank)
+        elif isinstance(msg, Failed):
+            self.finished.add(rank)
+            self.errors.append(f"worker {rank} raised:\n{msg.traceback}")
+
+    def recent(self) -> float:
+        return sum(self.window) / len(self.window) if self.window else math.nan
+
+
 class A3C:
     """Asynchronous advantage actor-critic over any TorchRL env.
 
@@ -77,11 +176,11 @@ class A3C:
         env_factory: picklable callable returning a (possibly batched) TorchRL ``EnvBase``.
         nets_factory: picklable callable ``env -> (actor, critic)``, or ``env -> {group:
             (actor, critic)}`` for a multi-agent env (one global net per group).
-        config: hyper-parameters and budget.
+        config: hyper-parameters and budget; ``config.seed`` also fixes the initial weights.
         output_dir: where logs and checkpoints go (``None``: no files).
         meta: plain data stored in checkpoints (e.g. how to rebuild env and nets).
         logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"`` or ``None``.
-        progress: draw a progress bar.
+        progress: show progress (a bar on a terminal, plain periodic lines otherwise).
     """
 
     def __init__(
@@ -98,6 +197,7 @@ class A3C:
         config.validate()
         _check_picklable("env_factory", env_factory)
         _check_picklable("nets_factory", nets_factory)
+        _check_logger(logger)
         self.env_factory = env_factory
         self.nets_factory = nets_factory
         self.config = config
@@ -109,11 +209,15 @@ class A3C:
         self.updates = 0
         self.episodes = 0
         self.elapsed = 0.0
-        env = env_factory()
-        try:
-            nets = as_learner_nets(nets_factory(env))
-        finally:
-            env.close()
+        # the initial weights come from the seed, not from whatever the caller's RNG holds,
+        # and the caller's RNG is left as it was
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(config.seed)
+            env = env_factory()
+            try:
+                nets = as_learner_nets(nets_factory(env))
+            finally:
+                env.close()
         self.global_nets = {k: ActorCritic(a, c) for k, (a, c) in nets.items()}
         for net in self.global_nets.values():
             net.share_memory()
@@ -122,6 +226,21 @@ class A3C:
                                      **config.optimizer_kwargs)
             for k, net in self.global_nets.items()
         }
+        self._shared: Shared | None = None  # set while training
+
+    # -- nets --------------------------------------------------------------------------
+    @property
+    def actor(self) -> Any:
+        """The global actor of a single-agent run (for a multi-agent one, see :attr:`actors`)."""
+        if set(self.global_nets) != {SINGLE}:
+            raise AttributeError(f"this run has one actor per group {sorted(self.global_nets)}: "
+                                 "use .actors[group]")
+        return self.global_nets[SINGLE].actor
+
+    @property
+    def actors(self) -> dict[str, Any]:
+        """The global actors by group (a single-agent run's under ``""``)."""
+        return {k: net.actor for k, net in self.global_nets.items()}
 
     # -- checkpoints -------------------------------------------------------------------
     @property
@@ -129,14 +248,30 @@ class A3C:
         return None if self.output_dir is None else self.output_dir / "checkpoint.pt"
 
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "nets": {k: net.state_dict() for k, net in self.global_nets.items()},
-            "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
-            "counters": {"frames": self.frames, "updates": self.updates,
-                         "episodes": self.episodes, "elapsed": self.elapsed},
-            "config": self.config.to_dict(),
-            "meta": self.meta,
-        }
+        """A snapshot of nets, optimiser statistics and counters, taken at one instant.
+
+        While training with ``lock_updates`` (the default) it is taken under the update lock,
+        so the counters and the optimisers' step counts agree; lock-free (Hogwild!) runs can
+        differ by the updates in flight.
+        """
+        shared = self._shared
+        lock = shared.lock if shared is not None else None
+        if lock is not None:
+            lock.acquire()
+        try:
+            if shared is not None:
+                self.frames, self.updates = shared.frames.value, shared.updates.value
+            return copy.deepcopy({
+                "nets": {k: net.state_dict() for k, net in self.global_nets.items()},
+                "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
+                "counters": {"frames": self.frames, "updates": self.updates,
+                             "episodes": self.episodes, "elapsed": self.elapsed},
+                "config": self.config.to_dict(),
+                "meta": self.meta,
+            })
+        finally:
+            if lock is not None:
+                lock.release()
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write an atomic checkpoint (default: ``output_dir/checkpoint.pt``)."""
@@ -154,17 +289,42 @@ class A3C:
                 f"{sorted(self.global_nets)}"
             )
         for k, net in self.global_nets.items():
-            net.load_state_dict(data["nets"][k])
-            self.optimizers[k].load_state_dict(data["optimizers"][k])
+            load_nets(net, data["nets"][k], f"{path}: nets of {k or 'the policy'!r}")
+            try:
+                self.optimizers[k].load_state_dict(data["optimizers"][k])
+            except (KeyError, ValueError, RuntimeError) as err:
+                raise ValueError(f"{path}: the optimiser state of {k or 'the policy'!r} does "
+                                 f"not fit ({type(err).__name__}: {err})") from None
         c = data["counters"]
         self.frames, self.updates = int(c["frames"]), int(c["updates"])
         self.episodes, self.elapsed = int(c["episodes"]), float(c["elapsed"])
         self.meta = {**data.get("meta", {}), **self.meta}
 
+    def _check_output_dir(self) -> None:
+        """Fail before any worker starts, not after the budget is spent."""
+        out = self.output_dir
+        if out is None:
+            return
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"output folder {str(out)!r} exists and is not a folder")
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=out, prefix=".write-check-"):
+                pass
+        except OSError as err:
+            raise ValueError(f"output folder {str(out)!r} is not writable: "
+                             f"{err.strerror or err}") from None
+
     # -- the run -----------------------------------------------------------------------
     def train(self) -> TrainResult:
-        """Run the workers until the budget is spent; Ctrl-C stops cleanly with a checkpoint."""
+        """Run the workers until the budget is spent.
+
+        SIGINT (Ctrl-C), SIGTERM and SIGHUP stop the run cleanly with a checkpoint; the result
+        says which signal (``stop_signal``). A worker failure raises :class:`WorkerError`
+        after the global nets are saved.
+        """
         cfg = self.config
+        self._check_output_dir()
         ctx = mp.get_context("spawn")
         shared = Shared(
             global_nets=self.global_nets,
@@ -175,141 +335,157 @@ class A3C:
             queue=ctx.Queue(),
             lock=ctx.Lock() if cfg.lock_updates else None,
         )
-        logger = self._make_logger()
-        bar = self._make_bar()
-        window: deque[float] = deque(maxlen=cfg.return_window)  # every group's episodes
-        windows: dict[str, deque[float]] = {}  # per group
-        losses: dict[int, dict[str, float]] = {}  # latest loss terms of each worker
-        worker_updates = {r: 0 for r in range(cfg.num_workers)}
-        worker_spans: dict[int, tuple[float, float]] = {}
+        watch = _Watch(cfg.return_window)
         procs = [
             ctx.Process(target=run_worker, name=f"a3c-worker-{r}", daemon=True,
                         args=(r, self.env_factory, self.nets_factory, cfg, shared))
             for r in range(cfg.num_workers)
         ]
+        logger = self._make_logger()
+        progress = make_progress(self.progress, cfg.total_frames, self.frames)
         start = time.monotonic()
         start_elapsed, start_frames = self.elapsed, self.frames
-        last_log = last_ckpt = start
-        finished: set[int] = set()
-        interrupted = False
-        error: str | None = None
         solved_at: tuple[int, float] | None = None
-        try:
-            for p in procs:
-                p.start()
-            while len(finished) < len(procs):
+        self._shared = shared
+        with _StopSignals() as signals:
+            try:
+                for p in procs:
+                    p.start()
+                solved_at = self._watch(procs, shared, watch, signals, logger, progress,
+                                        start, start_elapsed, start_frames)
+            finally:
+                shared.stop.set()
+                self._shutdown(procs, shared, watch)
+                progress.close()
+                self.frames, self.updates = shared.frames.value, shared.updates.value
+                self.episodes += watch.episodes
+                self.elapsed = start_elapsed + time.monotonic() - start
+                self._shared = None
+            ckpt, save_error = None, None
+            if self.checkpoint_path is not None:
                 try:
-                    kind, rank, payload = shared.queue.get(timeout=0.1)
-                except queue_mod.Empty:
-                    kind = None
-                if kind == "error":
-                    error = f"worker {rank} raised:\n{payload}"
-                    break
-                if kind in ("stats", "done"):
-                    for key, rets in payload["returns"].items():
-                        window.extend(rets)
-                        windows.setdefault(key, deque(maxlen=cfg.return_window)).extend(rets)
-                        self.episodes += len(rets)
-                    worker_updates[rank] += payload["updates"]
-                    if payload["losses"]:
-                        losses[rank] = payload["losses"]
-                    first, last = payload["span"]
-                    if first is not None:
-                        worker_spans[rank] = (worker_spans.get(rank, (first,))[0], last)
-                    if kind == "done":
-                        finished.add(rank)
-                dead = [p for r, p in enumerate(procs)
-                        if r not in finished and p.exitcode is not None]
-                if dead and error is None:
-                    error = self._drain_error(shared) or (
-                        f"worker {dead[0].name} died with exit code {dead[0].exitcode}"
-                        + (f" (signal {-dead[0].exitcode})" if dead[0].exitcode < 0 else "")
-                    )
-                    break
-                now = time.monotonic()
-                self.frames = shared.frames.value
-                self.updates = shared.updates.value
-                self.elapsed = start_elapsed + now - start
-                if (cfg.total_frames is not None and self.frames >= cfg.total_frames) or (
-                    cfg.max_seconds is not None and now - start >= cfg.max_seconds
-                ):
-                    shared.stop.set()
-                fps = (self.frames - start_frames) / max(now - start, 1e-9)
-                recent = sum(window) / len(window) if window else math.nan
-                if (solved_at is None and cfg.target_return is not None
-                        and len(window) == window.maxlen and recent >= cfg.target_return):
-                    solved_at = (self.frames, self.elapsed)
-                    shared.stop.set()
-                if bar is not None:
-                    bar.n = self.frames
-                    bar.set_postfix(fps=f"{fps:,.0f}", ret=f"{recent:.1f}", refresh=False)
-                    bar.refresh()
-                if logger is not None and now - last_log >= cfg.log_interval:
-                    last_log = now
-                    self._log(logger, fps, window, windows, losses)
-                if (cfg.checkpoint_interval is not None and self.checkpoint_path is not None
-                        and now - last_ckpt >= cfg.checkpoint_interval):
-                    last_ckpt = now
-                    self.save()
-        except KeyboardInterrupt:
-            interrupted = True
-        finally:
-            shared.stop.set()
-            self._shutdown(procs)
-            if bar is not None:
-                bar.close()
-        self.frames = shared.frames.value
-        self.updates = shared.updates.value
-        self.elapsed = start_elapsed + time.monotonic() - start
-        if error is not None:
-            raise WorkerError(error)
+                    ckpt = self.save()
+                except (OSError, ValueError) as err:
+                    if not watch.errors:
+                        raise
+                    save_error = err
+        if watch.errors:
+            where = (f"\nthe global nets were saved to {ckpt}" if ckpt is not None else
+                     f"\nthe checkpoint could not be written: {save_error}" if save_error else "")
+            raise WorkerError("\n".join(watch.errors) + where)
         if logger is not None:
             fps = (self.frames - start_frames) / max(self.elapsed - start_elapsed, 1e-9)
-            self._log(logger, fps, window, windows, losses)
-        ckpt = self.save() if self.checkpoint_path is not None else None
-        return TrainResult(self.frames, self.updates, self.episodes, self.elapsed,
-                           list(window), {k: list(w) for k, w in windows.items()}, interrupted,
-                           ckpt, worker_updates, worker_spans, solved_at)
+            self._log(logger, fps, watch)
+        return TrainResult(
+            frames=self.frames, updates=self.updates, episodes=self.episodes,
+            seconds=self.elapsed, returns=list(watch.window),
+            group_returns={k: list(w) for k, w in watch.windows.items()},
+            interrupted=signals.received is not None, stop_signal=signals.received,
+            checkpoint=ckpt, worker_updates=watch.worker_updates,
+            worker_spans=watch.worker_spans, bad_updates=watch.bad_updates,
+            solved_at=solved_at,
+        )
 
-    def _log(self, logger: Any, fps: float, window: deque[float],
-             windows: dict[str, deque[float]], losses: dict[int, dict[str, float]]) -> None:
-        step = self.frames
-        logger.log_scalar("frames_per_second", fps, step=step)
-        logger.log_scalar("updates", self.updates, step=step)
-        if window:
-            logger.log_scalar("episode_return", sum(window) / len(window), step=step)
-        for key, w in windows.items():
-            if key and w:
-                logger.log_scalar(f"episode_return/{key}", sum(w) / len(w), step=step)
-        for name in sorted({k for d in losses.values() for k in d}):
-            vals = [d[name] for d in losses.values() if name in d]
-            logger.log_scalar(name, sum(vals) / len(vals), step=step)
-
-    @staticmethod
-    def _drain_error(shared: Shared) -> str | None:
-        deadline = time.monotonic() + 0.5
-        while time.monotonic() < deadline:
+    def _watch(self, procs: list[Any], shared: Shared, watch: _Watch, signals: _StopSignals,
+               logger: Any, progress: Any, start: float, start_elapsed: float,
+               start_frames: int) -> tuple[int, float] | None:
+        """Read messages until every worker has finished, and stop them when it is time."""
+        cfg = self.config
+        last_log = last_ckpt = start
+        stopped_at: float | None = None
+        solved_at: tuple[int, float] | None = None
+        while len(watch.finished) < len(procs):
             try:
-                kind, rank, payload = shared.queue.get(timeout=0.05)
+                watch.receive(shared.queue.get(timeout=0.1))
             except queue_mod.Empty:
-                continue
-            if kind == "error":
-                return f"worker {rank} raised:\n{payload}"
-        return None
+                pass
+            if watch.errors or self._dead_worker(procs, shared, watch):
+                return solved_at
+            now = time.monotonic()
+            self.frames, self.updates = shared.frames.value, shared.updates.value
+            self.elapsed = start_elapsed + now - start
+            recent = watch.recent()
+            if (solved_at is None and cfg.target_return is not None
+                    and len(watch.window) == watch.window.maxlen and recent >= cfg.target_return):
+                solved_at = (self.frames, self.elapsed)
+            budget_spent = (
+                (cfg.total_frames is not None and self.frames >= cfg.total_frames)
+                or (cfg.max_seconds is not None and now - start >= cfg.max_seconds))
+            if stopped_at is None and (budget_spent or solved_at is not None
+                                       or signals.received is not None):
+                shared.stop.set()
+                stopped_at = now
+            if stopped_at is not None and now - stopped_at > _JOIN_TIMEOUT:
+                return solved_at  # a worker stuck in its env: the shutdown ends it
+            fps = (self.frames - start_frames) / max(now - start, 1e-9)
+            progress.update(self.frames, fps=fps, ret=recent,
+                            bad=sum(watch.bad_updates.values()))
+            if logger is not None and now - last_log >= cfg.log_interval:
+                last_log = now
+                self._log(logger, fps, watch)
+            if (cfg.checkpoint_interval is not None and self.checkpoint_path is not None
+                    and now - last_ckpt >= cfg.checkpoint_interval):
+                last_ckpt = now
+                self.save()
+        return solved_at
 
     @staticmethod
-    def _shutdown(procs: list[Any]) -> None:
+    def _dead_worker(procs: list[Any], shared: Shared, watch: _Watch) -> bool:
+        """A worker that exited without its final message (killed, or crashed hard)."""
+        for rank, p in enumerate(procs):
+            if rank in watch.finished or p.exitcode is None:
+                continue
+            deadline = time.monotonic() + 0.5  # its last message may still be in the pipe
+            while rank not in watch.finished and time.monotonic() < deadline:
+                try:
+                    watch.receive(shared.queue.get(timeout=0.05))
+                except queue_mod.Empty:
+                    pass
+            if rank not in watch.finished:
+                code = p.exitcode
+                watch.errors.append(f"worker {p.name} died with exit code {code}"
+                                    + (f" (signal {-code})" if code < 0 else ""))
+            if watch.errors:
+                return True
+        return False
+
+    @staticmethod
+    def _shutdown(procs: list[Any], shared: Shared, watch: _Watch) -> None:
+        """Let the workers finish (reading their last messages, so none blocks on a full
+        pipe), then terminate and kill what is left."""
         deadline = time.monotonic() + _JOIN_TIMEOUT
-        for p in procs:
-            if p.pid is not None:
-                p.join(timeout=max(0.0, deadline - time.monotonic()))
+        while time.monotonic() < deadline and any(p.is_alive() for p in procs):
+            try:
+                watch.receive(shared.queue.get(timeout=0.05))
+            except queue_mod.Empty:
+                pass
         for p in procs:
             if p.is_alive():
                 p.terminate()
                 p.join(timeout=2)
             if p.is_alive():
                 p.kill()
+            if p.pid is not None:
                 p.join()
+        while True:  # messages sent just before exiting
+            try:
+                watch.receive(shared.queue.get(timeout=0.05))
+            except (queue_mod.Empty, EOFError, OSError):
+                break
+
+    def _log(self, logger: Any, fps: float, watch: _Watch) -> None:
+        step = self.frames
+        logger.log_scalar("frames_per_second", fps, step=step)
+        logger.log_scalar("updates", self.updates, step=step)
+        logger.log_scalar("bad_updates", sum(watch.bad_updates.values()), step=step)
+        if watch.window:
+            logger.log_scalar("episode_return", watch.recent(), step=step)
+        for key, w in watch.windows.items():
+            if key and w:
+                logger.log_scalar(f"episode_return/{key}", sum(w) / len(w), step=step)
+        for name in sorted({k for d in watch.losses.values() for k in d}):
+            vals = [d[name] for d in watch.losses.values() if name in d]
+            logger.log_scalar(name, sum(vals) / len(vals), step=step)
 
     def _make_logger(self) -> Any:
         if self.logger_type is None or self.output_dir is None:
@@ -318,16 +494,3 @@ class A3C:
 
         return get_logger(self.logger_type, logger_name=str(self.output_dir / "logs"),
                           experiment_name="a3c")
-
-    def _make_bar(self) -> Any:
-        if not self.progress:
-            return None
-        from tqdm.auto import tqdm
-
-        return tqdm(total=self.config.total_frames, unit="frame", dynamic_ncols=True,
-                    initial=self.frames)
-
-
-def default_threads() -> None:
-    """Keep the parent light: it only watches, the workers compute."""
-    torch.set_num_threads(1)

@@ -1,29 +1,34 @@
-"""One A3C actor-learner process (Algorithm 4, lines 6-26; Algorithm 5 per typology).
+"""One A3C actor-learner process (Algorithm 4, lines 5-26; Algorithm 5 per typology).
 
 A worker owns its environment (a batched TorchRL env: every lane is an environment instance),
 local copies of the nets, a TorchRL ``Collector`` running the local policy, and one
-:class:`~microtraffic.objectives.A3CLoss` per agent group. Per segment it copies global ->
-local, collects ``n_steps`` steps on every lane, backpropagates locally, hands the gradients to
-the global parameters and steps the shared optimiser.
+:class:`~microtraffic.objectives.A3CLoss` per agent group. :func:`_loop` is the algorithm's
+skeleton; counting, messages and stopping live in the helpers below it.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import random
 import signal
-import time
 import traceback
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
+from torchrl.objectives import ValueEstimators
 
 from microtraffic.a3c.config import A3CConfig
-from microtraffic.a3c.episodes import EpisodeReturns
+from microtraffic.a3c.episodes import EpisodeReturns, LaneEpisodeEnds
+from microtraffic.a3c.messages import Failed, Finished, ProgressTally
 from microtraffic.a3c.sync import ActorCritic, WeightCopier, push_gradients
 from microtraffic.objectives import A3CLoss
 
@@ -31,6 +36,10 @@ EnvFactory = Callable[[], EnvBase]
 NetsFactory = Callable[[EnvBase], Any]
 
 SINGLE = ""  # learner key of a single-agent env (no group)
+
+
+class NonFiniteUpdates(RuntimeError):
+    """A group's updates were non-finite ``max_bad_updates`` times in a row."""
 
 
 def as_learner_nets(nets: Any) -> dict[str, tuple[TensorDictModule, TensorDictModule]]:
@@ -53,15 +62,11 @@ def as_learner_nets(nets: Any) -> dict[str, tuple[TensorDictModule, TensorDictMo
 
 def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModule,
               group: str) -> A3CLoss:
-    return A3CLoss(
-        actor,
-        critic,
-        entropy_coeff=config.entropy_coeff,
-        critic_coeff=config.critic_coeff,
-        loss_critic_type=config.loss_critic_type,
-        gamma=config.gamma,
-        group=group or None,
-    )
+    loss = A3CLoss(actor, critic, entropy_coeff=config.entropy_coeff,
+                   critic_coeff=config.critic_coeff, loss_critic_type=config.loss_critic_type,
+                   reduction=config.reduction, group=group or None)
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma)  # n-step returns
+    return loss
 
 
 @dataclass
@@ -71,128 +76,191 @@ class Shared:
     global_nets: dict[str, ActorCritic]
     optimizers: dict[str, torch.optim.Optimizer]
     frames: Any  # mp.Value("q")
-    updates: Any  # mp.Value("q")
+    updates: Any  # mp.Value("q"): pushes applied, counted with the optimiser steps
     stop: Any  # mp.Event
-    queue: Any  # mp.Queue
+    queue: Any  # mp.Queue of microtraffic.a3c.messages
     lock: Any  # mp.Lock, or None for lock-free (Hogwild!) steps
+    parent_pid: int = field(default_factory=os.getpid)
 
 
 @dataclass
 class _Learner:
+    """One group's local nets, its global nets and shared optimiser, and its loss."""
+
+    name: str
     local: ActorCritic
     global_: ActorCritic
     optimizer: torch.optim.Optimizer
     loss: A3CLoss
     copy: WeightCopier
+    bad_terms: set[str] = field(default_factory=set)  # non-finite loss terms since the push
+    bad_in_a_row: int = 0
 
     def __post_init__(self) -> None:
         self.params = list(self.local.parameters())
 
+    def accumulate(self, segment: TensorDictBase) -> dict[str, float]:
+        """Lines 18-23: n-step returns, both losses, and their gradients added to ``.grad``."""
+        out = self.loss(segment)
+        A3CLoss.total(out).backward()
+        values = {k: float(v.detach()) for k, v in out.items()}
+        self.bad_terms |= {k for k, v in values.items()
+                           if k.startswith("loss_") and not np.isfinite(v)}
+        return values
 
-class _Stats:
-    """Per-worker tallies, sent to the parent every ``interval`` seconds."""
+    def ready_to_push(self, max_grad_norm: float | None) -> str | None:
+        """Clip the accumulated gradient; ``None`` if it may be pushed, else what is wrong."""
+        grads = [p.grad for p in self.params if p.grad is not None]
+        if max_grad_norm is not None:
+            norm = torch.nn.utils.clip_grad_norm_(self.params, max_grad_norm)
+        else:
+            norm = torch.nn.utils.get_total_norm(grads) if grads else torch.zeros(())
+        if self.bad_terms:
+            return "loss term " + ", ".join(sorted(self.bad_terms))
+        if not bool(torch.isfinite(norm)):
+            return "gradient"
+        return None
 
-    def __init__(self, interval: float) -> None:
-        self.interval = interval
-        self.last = time.monotonic()
-        self.returns: dict[str, list[float]] = {}
-        self.updates = 0
-        self.losses: dict[str, float] = {}
-        self.first_update: float | None = None  # monotonic clock: comparable across processes
-        self.last_update: float | None = None
-
-    def due(self) -> bool:
-        return time.monotonic() - self.last >= self.interval
-
-    def flush(self) -> dict[str, Any]:
-        msg = {"returns": self.returns, "updates": self.updates, "losses": dict(self.losses),
-               "span": (self.first_update, self.last_update)}
-        self.returns, self.updates, self.last = {}, 0, time.monotonic()
-        return msg
+    def reset_segment(self) -> None:
+        """Drop the local gradients and re-copy the global weights (lines 7-8)."""
+        self.local.zero_grad(set_to_none=True)
+        self.bad_terms.clear()
+        self.copy()
 
 
 def run_worker(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
                config: A3CConfig, shared: Shared) -> None:
-    """Process entry point: run segments until the budget is spent or the parent says stop."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and tells us
+    """Process entry point: run segments until the budget is spent or the parent says stop.
+
+    Exactly one final message reaches the parent: :class:`Finished` or :class:`Failed`.
+    """
+    stop_here = _install_worker_signals(shared.parent_pid)
     torch.set_num_threads(1)  # one core per worker, or they fight for the cores
+    tally = ProgressTally(rank, config.log_interval / 2)
     try:
-        _loop(rank, env_factory, nets_factory, config, shared)
+        _loop(rank, env_factory, nets_factory, config, shared, tally, stop_here)
     except BaseException:
-        shared.queue.put(("error", rank, traceback.format_exc()))
+        shared.queue.put(Failed(tally.flush(), traceback.format_exc()))
         raise SystemExit(1) from None
+    shared.queue.put(Finished(tally.flush()))
 
 
-def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
-          config: A3CConfig, shared: Shared) -> None:
-    torch.manual_seed(config.seed + 7919 * (rank + 1))
+def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config: A3CConfig,
+          shared: Shared, tally: ProgressTally, stop_here: Callable[[], bool]) -> None:
+    seed_everything(config.seed + 7919 * (rank + 1))
     env = env_factory()
     env.set_seed(config.seed + 1000 * (rank + 1))
-    learners: dict[str, _Learner] = {}
-    for key, (actor, critic) in as_learner_nets(nets_factory(env)).items():
-        local = ActorCritic(actor, critic)
-        global_ = shared.global_nets[key]
-        loss = make_loss(config, actor, critic, key)
-        learners[key] = _Learner(local, global_, shared.optimizers[key], loss,
-                                 WeightCopier(global_, local))
-    for learner in learners.values():
-        learner.copy()  # lines 7-8: start from the global weights
-    trackers = {key: EpisodeReturns(lr.loss.tensor_keys.reward) for key, lr in learners.items()}
+    learners = _learners(env, nets_factory, config, shared)
+    returns = {key: EpisodeReturns(lr.loss.tensor_keys.reward) for key, lr in learners.items()}
+    lane_ends = LaneEpisodeEnds(env.batch_size, list(returns.values()))
     actors = [lr.local.actor for lr in learners.values()]
     policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
     lanes = max(1, env.batch_size.numel())
     collector = Collector(env, policy, frames_per_batch=config.n_steps * lanes, total_frames=-1,
-                          trust_policy=True,
-                          auto_register_policy_transforms=False)
-    stats = _Stats(config.log_interval / 2)
-    ended = torch.zeros(env.batch_size, dtype=torch.bool)  # lanes done since the last push
+                          trust_policy=True, auto_register_policy_transforms=False)
     try:
-        for batch in collector:
+        for learner in learners.values():
+            learner.copy()  # lines 7-8: start from the global weights
+        for segment in collector:  # lines 13-17: n steps on every lane, with the local policy
             for key, learner in learners.items():
-                out = learner.loss(batch)
-                A3CLoss.total(out).backward()  # lines 19-23: accumulate over the segment
-                prefix = f"{key}/" if key else ""
-                stats.losses.update({prefix + k: v.item() for k, v in out.items()})
-            for key, tracker in trackers.items():
-                stats.returns.setdefault(key, []).extend(tracker.update(batch))
-            with shared.frames.get_lock():
-                shared.frames.value += batch.numel()
-                frames = shared.frames.value
-            push = config.update == "n_steps"
-            if not push:
-                for tracker in trackers.values():  # a lane ends when any of its agents does
-                    ended |= tracker.done(batch).flatten(len(env.batch_size)).any(-1)
-                push = bool(ended.all())
-            if push:
-                for learner in learners.values():
-                    _push(learner, config, shared.lock)
-                ended.zero_()
-                stats.updates += 1
-                stats.last_update = time.monotonic()
-                if stats.first_update is None:
-                    stats.first_update = stats.last_update
-                with shared.updates.get_lock():
-                    shared.updates.value += 1
-            if stats.due():
-                shared.queue.put(("stats", rank, stats.flush()))
-            if shared.stop.is_set() or (
-                config.total_frames is not None and frames >= config.total_frames
-            ):
+                losses = learner.accumulate(segment)  # lines 18-23
+                tally.add_losses({f"{key}/{k}" if key else k: v for k, v in losses.items()})
+            for key, tracker in returns.items():
+                tally.add_returns(key, tracker.update(segment))
+            frames = _count_frames(shared, segment.numel())
+            # lines 24-25 (every segment; Delayed A3C: once every lane has ended an episode)
+            if config.update == "n_steps" or lane_ends.all_ended(segment):
+                _push(learners, config, shared, tally)
+            if tally.due():
+                shared.queue.put(tally.flush())
+            if (shared.stop.is_set() or stop_here()
+                    or (config.total_frames is not None and frames >= config.total_frames)):
                 break
     finally:
-        shared.queue.put(("done", rank, stats.flush()))
         collector.shutdown()
 
 
-def _push(learner: _Learner, config: A3CConfig, lock: Any) -> None:
-    """Lines 24-25: update the global nets with the local gradients, then re-copy them."""
-    if config.max_grad_norm is not None:
-        torch.nn.utils.clip_grad_norm_(learner.params, config.max_grad_norm)
-    push_gradients(learner.local, learner.global_)
-    if lock is None:
-        learner.optimizer.step()
-    else:
-        with lock:
-            learner.optimizer.step()
-    learner.local.zero_grad(set_to_none=True)
-    learner.copy()  # lines 7-8 of the next segment
+def _learners(env: EnvBase, nets_factory: NetsFactory, config: A3CConfig,
+              shared: Shared) -> dict[str, _Learner]:
+    learners = {}
+    for key, (actor, critic) in as_learner_nets(nets_factory(env)).items():
+        local, global_ = ActorCritic(actor, critic), shared.global_nets[key]
+        learners[key] = _Learner(key, local, global_, shared.optimizers[key],
+                                 make_loss(config, actor, critic, key),
+                                 WeightCopier(global_, local))
+    return learners
+
+
+def _count_frames(shared: Shared, n: int) -> int:
+    with shared.frames.get_lock():
+        shared.frames.value += n
+        return int(shared.frames.value)
+
+
+def _push(learners: dict[str, _Learner], config: A3CConfig, shared: Shared,
+          tally: ProgressTally) -> None:
+    """Lines 24-25: each group's local gradient into its global nets, one shared optimiser
+    step each, then lines 7-8 of the next segment. A non-finite gradient is never pushed."""
+    ready = []
+    for learner in learners.values():
+        problem = learner.ready_to_push(config.max_grad_norm)
+        if problem is None:
+            learner.bad_in_a_row = 0
+            ready.append(learner)
+            continue
+        learner.bad_in_a_row += 1
+        tally.add_bad_update(learner.name)
+        if learner.bad_in_a_row >= config.max_bad_updates:
+            group = f"group {learner.name!r}" if learner.name else "the policy"
+            raise NonFiniteUpdates(
+                f"{group}: {learner.bad_in_a_row} updates in a row had a non-finite {problem} "
+                f"(max_bad_updates={config.max_bad_updates}); none of them was applied, the "
+                "global weights are unchanged. Check the env's rewards and observations."
+            )
+    if ready:
+        # the counter moves with the optimiser steps, so a checkpoint taken under the lock
+        # sees both at the same instant
+        with shared.lock if shared.lock is not None else contextlib.nullcontext():
+            for learner in ready:
+                push_gradients(learner.local, learner.global_)
+                learner.optimizer.step()
+            with shared.updates.get_lock():
+                shared.updates.value += 1
+        tally.add_update()
+    for learner in learners.values():
+        learner.reset_segment()
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and ``random`` in this process (envs may draw from any of them)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def _install_worker_signals(parent_pid: int) -> Callable[[], bool]:
+    """Ctrl-C goes to the parent, which tells the workers; SIGTERM/SIGHUP to a worker end its
+    loop cleanly; a worker whose parent dies exits at once (Linux: ``PR_SET_PDEATHSIG``) or at
+    the end of its segment (elsewhere: the parent pid changes). Returns "should I stop?"."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    asked: list[int] = []
+
+    def ask_stop(signum: int, frame: Any) -> None:
+        asked.append(signum)
+
+    signal.signal(signal.SIGTERM, ask_stop)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, ask_stop)
+    _die_with_parent()
+    return lambda: bool(asked) or os.getppid() != parent_pid
+
+
+def _die_with_parent() -> None:
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the parent-pid check still applies
+        pass

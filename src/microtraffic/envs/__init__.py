@@ -13,15 +13,12 @@ from microtraffic import plugins
 def make(name: str, **kwargs: Any) -> EnvBase:
     """Build the environment registered as ``name``, passing ``kwargs`` to its factory.
 
+    A keyword argument the factory does not take is a ``ValueError`` listing the accepted ones
+    (see :func:`microtraffic.plugins.build`).
+
     >>> env = make("gym", id="CartPole-v1", num_envs=4)  # doctest: +SKIP
     """
-    factory = plugins.load(plugins.ENVS, name)
-    env = factory(**kwargs)
-    if not isinstance(env, EnvBase):
-        raise TypeError(
-            f"env plugin {name!r} returned {type(env).__name__}, expected a torchrl EnvBase"
-        )
-    return env
+    return plugins.build(plugins.ENVS, name, kwargs, returns=EnvBase)
 
 
 def make_with_transforms(

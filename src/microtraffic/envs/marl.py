@@ -73,6 +73,7 @@ def make_pettingzoo_env(
     *,
     env: str | Callable[..., Any] | None = None,
     use_mask: bool = True,
+    done_on_any: bool | None = None,
     group_map: str | dict[str, list[str]] | None = None,
     seed: int | None = None,
     device: str = "cpu",
@@ -84,6 +85,9 @@ def make_pettingzoo_env(
     ``PettingZooEnv``; it may need that family's extras) or ``env`` (``"module:callable"`` or a
     callable returning a ``ParallelEnv``, called with ``kwargs``). ``use_mask`` (default on)
     adds TorchRL's per-agent ``mask``, so agents that leave contribute nothing to the loss.
+    ``done_on_any`` is TorchRL's: whether the episode ends when any agent is done (``None``:
+    TorchRL's default, which ends it at the first agent that leaves; pass ``False`` to let the
+    others go on until all are done).
     """
     from torchrl.envs import PettingZooEnv, PettingZooWrapper
 
@@ -91,8 +95,8 @@ def make_pettingzoo_env(
         raise ValueError("pass exactly one of task= (a PettingZoo task name) or env=")
     if task is not None:
         return PettingZooEnv(task=task, parallel=True, use_mask=use_mask,
-                             group_map=_group_map(group_map), seed=seed, device=device,
-                             **kwargs)
+                             done_on_any=done_on_any, group_map=_group_map(group_map),
+                             seed=seed, device=device, **kwargs)
     parallel_env = _resolve(env)(**kwargs)
-    return PettingZooWrapper(env=parallel_env, use_mask=use_mask,
+    return PettingZooWrapper(env=parallel_env, use_mask=use_mask, done_on_any=done_on_any,
                              group_map=_group_map(group_map), seed=seed, device=device)

@@ -6,6 +6,11 @@
 ``(g, "done" | "terminated" | "truncated")`` ``[E, n, 1]``, ``(g, "mask")`` ``[E, n]``,
 ``(g, "is_init")`` ``[E, n, 1]`` and diagnostics under ``(g, "info")``. The root done flags stay
 False (the world runs on) unless ``max_steps`` is set. See ``docs/simulator.md``.
+
+``mask`` is the validity of the transition that starts at a step: True where a vehicle will act
+in the next step. It ends with the vehicle: in the output of the step where a vehicle ends
+(``done``), its slot is already False unless a new vehicle spawned there, so no loss, return or
+metric ever sees a transition of an empty slot.
 """
 
 from __future__ import annotations
@@ -41,15 +46,12 @@ def resolve_typology(name: str | Typology) -> Typology:
     if not isinstance(name, str):
         raise TypeError(f"a typology is named by a string, got {type(name).__name__}")
     try:
-        obj = plugins.load(plugins.AGENT_TYPES, name)
+        return plugins.load(plugins.AGENT_TYPES, name, expect=Typology)
     except plugins.UnknownPluginError:
         available = ", ".join(plugins.names(plugins.AGENT_TYPES)) or "none"
         raise ValueError(
             f"unknown typology {name!r}; expected one of the registered agent types: {available}"
         ) from None
-    if not isinstance(obj, Typology):
-        raise TypeError(f"agent type {name!r} is a {type(obj).__name__}, expected a Typology")
-    return obj
 
 
 def _counts(arg: Mapping[Any, int] | None, what: str) -> dict[Any, int]:
@@ -355,7 +357,11 @@ class TrafficEnv(EnvBase):
                 root_truncated, advance: bool = True) -> TensorDictBase:
         w = self.world
         E, dev = self.num_envs, self.device
-        mask = w.active
+        # ``present``: a vehicle is in the slot in this step (one that ends now included), so
+        # its reward and info count. ``valid`` (the ``mask`` key): the transition that starts
+        # here belongs to a vehicle; a vehicle's validity ends with it, so the root step after
+        # its end is masked unless a new vehicle spawned there.
+        present, valid = w.active, w.alive()
         if self.obs_mode == "features":
             obs = features(w, self.neighbours)
             pixels = None
@@ -365,8 +371,8 @@ class TrafficEnv(EnvBase):
         data: dict[str, Any] = {}
         for g in self.groups:
             sl = self.group_slices[g]
-            m = mask[:, sl]
-            m1 = m[..., None]
+            m = valid[:, sl]
+            m1 = present[:, sl, None]
 
             def col(x: torch.Tensor, sl=sl, m1=m1) -> torch.Tensor:
                 x = x[:, sl, None]
@@ -458,6 +464,12 @@ def make_intersection(
     net = _cached_intersection(arms, float(arm_length), float(lay.get("lane_width", 3.5)))
     return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode, **kwargs)
 
+
+# what the factories take through **kwargs, so a misspelt name fails before anything is built
+make_roundabout.accepted_kwargs = plugins.forwarded_kwargs(  # type: ignore[attr-defined]
+    make_roundabout, TrafficEnv, extra=("lane_width", "angles"))
+make_intersection.accepted_kwargs = plugins.forwarded_kwargs(  # type: ignore[attr-defined]
+    make_intersection, TrafficEnv, extra=("lane_width",))
 
 _CACHE: dict[tuple, Network] = {}
 

@@ -4,10 +4,16 @@ For each value of the swept key, the style transform pins that key (``fixed``) a
 other style keys from their training ranges, as the thesis's Fig. 4 varies one parameter at a
 time. The same sweep can be run for the IDM baseline, whose parameters follow the style
 through :meth:`microtraffic.agents.IDMParams.from_style`.
+
+A value outside the range the model was trained on (the style transform's ``ranges``) is
+allowed but warned about (:class:`StyleExtrapolationWarning`): the policy never saw it, so its
+metrics there are an extrapolation, and the report labels them so. NaN and inf are refused.
 """
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -17,7 +23,12 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from microtraffic.envs import make_with_transforms
 from microtraffic.eval.metrics import TrafficMetrics, traffic_metrics
 
-__all__ = ["style_sweep", "check_sweep", "parse_sweep"]
+__all__ = ["style_sweep", "check_sweep", "check_sweep_values", "parse_sweep", "trained_ranges",
+           "StyleExtrapolationWarning"]
+
+
+class StyleExtrapolationWarning(UserWarning):
+    """A swept style value outside the range the model was trained on."""
 
 
 def parse_sweep(text: str) -> tuple[str, list[float]]:
@@ -29,6 +40,10 @@ def parse_sweep(text: str) -> tuple[str, list[float]]:
         values = []
     if not sep or not key or not values:
         raise ValueError(f"--sweep {text!r}: expected KEY=V1,V2,... e.g. aggressiveness=0,0.5,1")
+    for v in values:
+        if not math.isfinite(v):
+            raise ValueError(f"--sweep {text!r}: {v} is not a finite number; expected finite "
+                             "values, e.g. aggressiveness=0,0.5,1")
     return key, values
 
 
@@ -55,6 +70,44 @@ def check_sweep(env_spec: Mapping[str, Any], key: str) -> None:
         )
 
 
+def trained_ranges(env_spec: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
+    """``{style key: (low, high)}`` the model drew its styles from during training.
+
+    The style transform's defaults overridden by the recipe's ``ranges``; keys pinned with
+    ``fixed`` were not trained over and are left out. Empty without the style transform.
+    """
+    from microtraffic.transforms.style import DEFAULT_RANGES, STYLE_KEYS
+
+    style = _style_kwargs(env_spec)
+    if style is None:
+        return {}
+    ranges = {**DEFAULT_RANGES, **dict(style.get("ranges") or {})}
+    fixed = style.get("fixed") or {}
+    return {k: (float(ranges[k][0]), float(ranges[k][1])) for k in STYLE_KEYS if k not in fixed}
+
+
+def check_sweep_values(env_spec: Mapping[str, Any], key: str, values: Sequence[float]) -> list[str]:
+    """Check a sweep before running it: one message per value outside the trained range.
+
+    Raises ``ValueError`` for a key the model was not trained over (:func:`check_sweep`) and
+    for a value that is not a finite number; an empty list means no extrapolation.
+    """
+    check_sweep(env_spec, key)
+    lo, hi = trained_ranges(env_spec)[key]
+    messages = []
+    for value in values:
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not math.isfinite(v):
+            raise ValueError(f"sweep {key}={value!r}: expected a finite number")
+        if not lo <= v <= hi:
+            messages.append(f"sweep {key}={v:g} is outside the trained range [{lo:g}, {hi:g}]: "
+                            "its metrics are an extrapolation")
+    return messages
+
+
 def _env(env_spec: Mapping[str, Any], key: str, value: float, seed: int, num_envs: int):
     style = _style_kwargs(env_spec) or {}
     style = {**style, "fixed": {**style.get("fixed", {}), key: value}, "seed": seed}
@@ -78,9 +131,14 @@ def style_sweep(
     """Metrics per swept value, for the learned ``actors`` or (``idm=True``) the IDM baseline.
 
     ``env_spec`` is ``{"name", "kwargs", "transforms"}`` as stored in a checkpoint's meta;
-    ``deterministic`` as in :func:`~microtraffic.eval.metrics.traffic_metrics`.
+    ``deterministic`` as in :func:`~microtraffic.eval.metrics.traffic_metrics`. A value outside
+    the trained range warns (:class:`StyleExtrapolationWarning`, learned actors only: the IDM
+    baseline was not trained); a non-finite one is a ``ValueError`` before anything runs.
     """
-    check_sweep(env_spec, key)
+    messages = check_sweep_values(env_spec, key, values)
+    if not idm:
+        for message in messages:
+            warnings.warn(message, StyleExtrapolationWarning, stacklevel=2)
     out = []
     for value in values:
         torch.manual_seed(seed)

@@ -12,8 +12,9 @@ Read it against Algorithm 4 of the reference:
   ``loss_critic_type="l2"``, times ``critic_coeff``);
 * lines 24-25 (pushing into the global nets) live in :mod:`microtraffic.a3c`, not here.
 
-With ``reduction="sum"``, ``critic_coeff=1`` and ``entropy_coeff=0`` the two losses equal the
-sums of lines 21-22 exactly; ``reduction="mean"`` divides by the number of valid entries.
+With ``reduction="sum"``, ``critic_coeff=1`` and ``entropy_coeff=0`` (``A3CConfig.paper()``)
+the two losses equal the sums of lines 21-22 exactly; ``reduction="mean"`` divides by the
+number of valid entries.
 
 What :class:`torchrl.objectives.A2CLoss` lacks and this class adds: TD(1) and a squared-error
 critic as defaults, a per-agent validity mask (an empty vehicle slot contributes nothing, not
@@ -32,16 +33,36 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.utils import ValueEstimators
 
-__all__ = ["A3CLoss"]
+__all__ = ["A3CLoss", "check_loss_options", "ENTROPY_COEFF", "CRITIC_COEFF", "REDUCTIONS",
+           "CRITIC_LOSSES"]
 
-_REDUCTIONS = ("mean", "sum", "none")
-_CRITIC_LOSSES = ("l1", "l2", "smooth_l1")
+# The defaults, defined once (A3CConfig and the CLI read them from here). Algorithm 4 weighs
+# the two losses equally and has no entropy term: A3CConfig.paper() is that; these are the
+# practical defaults of A3C implementations (the A3C paper's entropy weight, a halved critic).
+ENTROPY_COEFF = 0.01
+CRITIC_COEFF = 0.5
+REDUCTIONS = ("mean", "sum")
+CRITIC_LOSSES = ("l1", "l2", "smooth_l1")
 # loss key -> entry name inside a group
 _GROUP_KEYS = {
     "action": "action", "reward": "reward", "done": "done", "terminated": "terminated",
     "value": "state_value", "advantage": "advantage", "value_target": "value_target",
     "sample_log_prob": "action_log_prob",
 }
+
+
+def check_loss_options(*, entropy_coeff: float, critic_coeff: float, loss_critic_type: str,
+                       reduction: str) -> None:
+    """Raise ``ValueError`` naming the first bad loss option (the one place that checks them)."""
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction={reduction!r}; expected one of {list(REDUCTIONS)}")
+    if loss_critic_type not in CRITIC_LOSSES:
+        raise ValueError(
+            f"loss_critic_type={loss_critic_type!r}; expected one of {list(CRITIC_LOSSES)}")
+    if not entropy_coeff >= 0:
+        raise ValueError(f"entropy_coeff={entropy_coeff!r}; expected >= 0")
+    if not critic_coeff >= 0:
+        raise ValueError(f"critic_coeff={critic_coeff!r}; expected >= 0")
 
 
 class A3CLoss(A2CLoss):
@@ -55,24 +76,27 @@ class A3CLoss(A2CLoss):
         critic_coeff: weight of the critic loss. Algorithm 4 weighs both losses equally: ``1``.
         loss_critic_type: ``"l2"`` (squared error, Algorithm 4 line 22), ``"l1"`` or
             ``"smooth_l1"``.
-        reduction: ``"mean"`` over valid entries, ``"sum"`` (Algorithm 4's accumulation), or
-            ``"none"``.
-        gamma: discount of the default TD(1) estimator.
+        reduction: ``"mean"`` over valid entries, or ``"sum"`` (Algorithm 4's accumulation).
         group: an agent group of a multi-agent env (e.g. ``"car"``): every key (action, reward,
             done, terminated, value, advantage, ...) is looked up under it, and ``mask_key``
             defaults to ``(group, "mask")``.
         mask_key: key of a boolean validity mask, e.g. ``("car", "mask")``; masked entries
             contribute nothing. ``None`` uses TorchRL's automatic masks only.
         **kwargs: forwarded to :class:`~torchrl.objectives.A2CLoss` (``separate_losses``,
-            ``functional``, ``clip_value``, ...).
+            ``functional``, ``clip_value``, ``advantage_norm``, ...).
 
-    For a multi-agent group, ``A3CLoss(actor, critic, group="car")`` is shorthand for::
+    As with TorchRL's losses, the discount belongs to the value estimator, built lazily (TD(1)
+    with TorchRL's default discount unless told otherwise), so keys may be set after
+    construction::
 
         loss = A3CLoss(actor, critic, mask_key=("car", "mask"))
         loss.set_keys(reward=("car", "reward"), done=("car", "done"),
                       terminated=("car", "terminated"), value=("car", "state_value"),
                       advantage=("car", "advantage"), value_target=("car", "value_target"),
                       action=("car", "action"), sample_log_prob=("car", "action_log_prob"))
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=0.98)
+
+    ``A3CLoss(actor, critic, group="car")`` is shorthand for the first two statements.
     """
 
     default_value_estimator = ValueEstimators.TD1
@@ -82,25 +106,16 @@ class A3CLoss(A2CLoss):
         actor_network: TensorDictModule,
         critic_network: TensorDictModule,
         *,
-        entropy_coeff: float = 0.01,
-        critic_coeff: float = 1.0,
+        entropy_coeff: float = ENTROPY_COEFF,
+        critic_coeff: float = CRITIC_COEFF,
         loss_critic_type: str = "l2",
         reduction: str = "mean",
-        gamma: float = 0.99,
         group: str | None = None,
         mask_key: NestedKey | None = None,
         **kwargs: Any,
     ) -> None:
-        if reduction not in _REDUCTIONS:
-            raise ValueError(f"reduction={reduction!r}; expected one of {_REDUCTIONS}")
-        if loss_critic_type not in _CRITIC_LOSSES:
-            raise ValueError(
-                f"loss_critic_type={loss_critic_type!r}; expected one of {_CRITIC_LOSSES}"
-            )
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma={gamma!r}; expected a discount in [0, 1]")
-        if entropy_coeff < 0:
-            raise ValueError(f"entropy_coeff={entropy_coeff!r}; expected >= 0")
+        check_loss_options(entropy_coeff=entropy_coeff, critic_coeff=critic_coeff,
+                           loss_critic_type=loss_critic_type, reduction=reduction)
         kwargs.setdefault("functional", False)
         super().__init__(
             actor_network,
@@ -112,19 +127,12 @@ class A3CLoss(A2CLoss):
             reduction=reduction,
             **kwargs,
         )
-        self.gamma = gamma
         if group is not None:
             self.set_keys(**{key: (group, entry) for key, entry in _GROUP_KEYS.items()})
             if mask_key is None:
                 mask_key = (group, "mask")
         if mask_key is not None:
             self.loss_mask_key = mask_key
-        self.make_value_estimator(ValueEstimators.TD1, gamma=gamma)
-
-    def make_value_estimator(self, value_type: ValueEstimators | None = None, **hyperparams):
-        if value_type in (None, ValueEstimators.TD1):
-            hyperparams.setdefault("gamma", getattr(self, "gamma", 0.99))
-        return super().make_value_estimator(value_type, **hyperparams)
 
     def _broadcast_done(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Copy team-level done flags to a group's per-agent keys when only the former exist."""

@@ -10,15 +10,12 @@ from microtraffic import plugins
 
 
 def make(name: str, **kwargs: Any) -> Transform:
-    """Build the transform registered as ``name``, passing ``kwargs`` to its factory."""
-    factory = plugins.load(plugins.TRANSFORMS, name)
-    transform = factory(**kwargs)
-    if not isinstance(transform, Transform):
-        raise TypeError(
-            f"transform plugin {name!r} returned {type(transform).__name__}, "
-            "expected a torchrl Transform"
-        )
-    return transform
+    """Build the transform registered as ``name``, passing ``kwargs`` to its factory.
+
+    A keyword argument the factory does not take is a ``ValueError`` listing the accepted ones
+    (see :func:`microtraffic.plugins.build`).
+    """
+    return plugins.build(plugins.TRANSFORMS, name, kwargs, returns=Transform)
 
 
 def available() -> list[str]:

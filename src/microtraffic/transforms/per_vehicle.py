@@ -66,9 +66,14 @@ class PerVehicleTransform(Transform):
 
     # -- helpers for subclasses --------------------------------------------------------
     def append_observation(self, td: TensorDictBase, group: str, shown: torch.Tensor) -> None:
-        """Append ``shown`` ``[*batch, n, m]`` to the group's observation, zeros for empty slots."""
-        mask = td.get((group, "mask"))[..., None]
-        shown = torch.where(mask, shown, torch.zeros_like(shown))
+        """Append ``shown`` ``[*batch, n, m]`` to the group's observation, zeros for empty slots
+        (a vehicle that ends in this step still shows its values: a truncated one's last
+        observation is what its value is bootstrapped from)."""
+        present = td.get((group, "mask"))
+        done = td.get((group, "done"), None)
+        if done is not None:
+            present = present | done.squeeze(-1)
+        shown = torch.where(present[..., None], shown, torch.zeros_like(shown))
         obs = td.get((group, self.observation_key))
         td.set((group, self.observation_key), torch.cat([obs, shown.to(obs.dtype)], -1))
 

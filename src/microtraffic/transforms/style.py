@@ -33,6 +33,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
+from microtraffic import plugins
 from microtraffic.transforms.per_vehicle import PerVehicleTransform
 
 __all__ = ["DrivingStyle", "STYLE_KEYS", "DEFAULT_RANGES", "DEFAULT_WEIGHTS", "make_style"]
@@ -141,9 +142,9 @@ class DrivingStyle(PerVehicleTransform):
         terms = next_td.get((group, "reward_terms"))
         aggr, target = values[..., 0:1], values[..., 1:2]
         speed = next_td.get((group, "info", "speed"))
-        valid = next_td.get((group, "mask"))[..., None]
+        acted = td.get((group, "mask"))[..., None]  # the vehicles that drove in this step
         speed_vs_target = -((speed - target).abs() / target).clamp(max=1.0)
-        speed_vs_target = torch.where(valid, speed_vs_target, torch.zeros_like(speed))
+        speed_vs_target = torch.where(acted, speed_vs_target, torch.zeros_like(speed))
         w = self.weights
         return (w["goal"] * terms["goal"] + w["crash"] * terms["crash"]
                 + (1.0 - aggr) * (w["danger"] * terms["danger"]
@@ -165,3 +166,6 @@ class DrivingStyle(PerVehicleTransform):
 def make_style(**kwargs: Any) -> DrivingStyle:
     """Entry point of the built-in ``style`` transform plugin."""
     return DrivingStyle(**kwargs)
+
+
+make_style.accepted_kwargs = plugins.forwarded_kwargs(make_style, DrivingStyle)  # type: ignore[attr-defined]
