@@ -8,11 +8,8 @@ PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO   ?= runs/demo
 DEMO_SECONDS ?= 240
 PRETRAIN_SECONDS ?= 1800
-# The roundabout recipe of the main job and of the pretrained model (docs/pretrained.md):
-# decisions every 0.4 s (gamma 0.98 keeps the 0.99-per-0.2-s horizon), 60 s per vehicle, and
-# "danger" for entering with a priority vehicle less than 4 s away (priced by 1 - aggressiveness).
-ROUNDABOUT := roundabout num_envs=16 "typologies={'car': 8}" dt=0.4 max_vehicle_steps=150 \
-	danger_time=4.0 --style --workers 2 --n-steps 10 --gamma 0.98 --seed 0
+# The main job's recipe (and the pretrained model's) is data: src/microtraffic/recipes/
+# roundabout.toml, read by `microtraffic train --recipe roundabout`, the benchmark and the tests.
 
 .PHONY: venv install install-test demo pretrained test lint bench clean
 
@@ -31,13 +28,13 @@ install-test: venv
 # The main job: roundabout drivers with driving styles (features mode, 2 workers, a few
 # minutes), then a style sweep against the IDM baseline, written to $(DEMO)/report.
 demo: install
-	$(BIN)/microtraffic train $(ROUNDABOUT) --seconds $(DEMO_SECONDS) --out $(DEMO)
+	$(BIN)/microtraffic train --recipe roundabout --seconds $(DEMO_SECONDS) --out $(DEMO)
 	$(BIN)/microtraffic evaluate $(DEMO)/checkpoint.pt --steps 600 --num-envs 16 \
 		--sweep aggressiveness=0,0.25,0.5,0.75,1 --sweep target_speed=4.5,5.5,6.5,7.5,8.5
 
 # The pretrained model shipped as package data (src/microtraffic/pretrained/).
 pretrained: install
-	$(BIN)/microtraffic train $(ROUNDABOUT) --seconds $(PRETRAIN_SECONDS) --out runs/pretrained
+	$(BIN)/microtraffic train --recipe roundabout --seconds $(PRETRAIN_SECONDS) --out runs/pretrained
 	$(BIN)/python -c "from microtraffic.a3c.checkpoint import export_policy; \
 		export_policy('runs/pretrained/checkpoint.pt', \
 		'src/microtraffic/pretrained/roundabout_features.pt')"

@@ -1,7 +1,7 @@
 """Roundabout drivers trained from scratch on a fixed wall-clock budget, then a style sweep.
 
-Trains multi-agent A3C (features mode, parameter sharing, driving styles, 2 workers; the
-Makefile's ``ROUNDABOUT`` recipe) on the built-in roundabout for ``--minutes`` (default 30),
+Trains multi-agent A3C (features mode, parameter sharing, driving styles, 2 workers: the
+shipped ``roundabout`` recipe) on the built-in roundabout for ``--minutes`` (default 30),
 evaluates the learned drivers (the mode of the policy) and the IDM baseline on the same
 aggressiveness and target-speed sweeps, prints the table, and checks the targets of the issue
 that asked for it:
@@ -53,10 +53,8 @@ def main() -> None:
     args = parser.parse_args()
     print(f"machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
     start = time.perf_counter()
-    # the Makefile's ROUNDABOUT recipe (main job and pretrained model)
-    cli(["train", "roundabout", "num_envs=16", "typologies={'car': 8}", "dt=0.4",
-         "max_vehicle_steps=150", "danger_time=4.0", "--style", "--workers", "2",
-         "--n-steps", "10", "--gamma", "0.98", "--seconds", str(args.minutes * 60),
+    # the shipped roundabout recipe (main job and pretrained model)
+    cli(["train", "--recipe", "roundabout", "--seconds", str(args.minutes * 60),
          "--seed", str(args.seed), "--out", str(args.out), "--no-progress"])
     print(f"trained for {time.perf_counter() - start:.0f} s")
     report = args.out / "report"

@@ -116,6 +116,71 @@ def bench_microtraffic(num_envs: int, obs_mode: str, seconds: float, cars: int =
     return _rate(step, seconds)
 
 
+def _recipe_env(lanes: int):
+    """The main job's env (the shipped roundabout recipe, with its style transform)."""
+    from microtraffic import recipes
+    from microtraffic.envs import make_with_transforms
+
+    spec = recipes.load_recipe("roundabout")["env"]
+    return make_with_transforms(spec["name"], transforms=spec["transforms"],
+                                **{**spec["kwargs"], "num_envs": lanes, "seed": 0})
+
+
+def bench_recipe_env(lanes: int, seconds: float) -> float:
+    """Lane-steps/s of the main job's env step alone (TorchRL ``step_and_maybe_reset``, one
+    action reused): what a training worker could reach if learning cost nothing."""
+    env = _recipe_env(lanes)
+    state = {"td": env.reset()}
+    action = env.rand_action(state["td"].clone())["car", "action"].clone()
+
+    def step() -> int:
+        td = state["td"].set(("car", "action"), action)
+        _, state["td"] = env.step_and_maybe_reset(td)
+        return lanes
+
+    return _rate(step, seconds)
+
+
+def bench_training_loop(lanes: int, seconds: float) -> float:
+    """Lane-steps/s of one A3C worker's loop on the main job's recipe: the real worker code
+    (``microtraffic.a3c.worker._loop``: collector, loss, backward, push, weight copy) run in
+    this process, timed after its first segments."""
+    import functools
+
+    import torch.multiprocessing as mp
+
+    from microtraffic import recipes
+    from microtraffic.a3c import A3C
+    from microtraffic.a3c.messages import ProgressTally, Shared
+    from microtraffic.a3c.worker import _loop
+
+    recipe = recipes.load_recipe("roundabout")
+    config = _config(recipe, lanes, seconds)
+    env_factory = functools.partial(_recipe_env, lanes)
+    trainer = A3C(env_factory, recipes.nets_factory(recipe), config, progress=False,
+                  logger=None)
+    ctx = mp.get_context("spawn")
+    shared = Shared(trainer.global_nets, trainer.optimizers, ctx.Value("q", 0),
+                    ctx.Value("q", 0), ctx.Event(), ctx.Queue(), ctx.Lock())
+    marks: list[tuple[float, int]] = []
+
+    def stop_here() -> bool:  # called once per segment: the clock of the measurement
+        marks.append((time.perf_counter(), shared.frames.value))
+        return marks[-1][0] - marks[0][0] > seconds and len(marks) > 5
+
+    _loop(0, env_factory, recipes.nets_factory(recipe), config, shared,
+          ProgressTally(0, 1e9), stop_here)
+    (t0, f0), (t1, f1) = marks[2], marks[-1]  # after the first segments (warm-up)
+    return (f1 - f0) / (t1 - t0)
+
+
+def _config(recipe: dict, lanes: int, seconds: float):
+    from microtraffic.a3c import A3CConfig
+
+    return A3CConfig(**{**recipe["a3c"], "num_workers": 1}, total_frames=10**12,
+                     checkpoint_interval=None)
+
+
 def bench_highway(seconds: float) -> tuple[float, float] | None:
     try:
         import gymnasium as gym
@@ -192,6 +257,13 @@ def main() -> None:
     bare = bench_microtraffic(1024, "features", max(seconds, 2.0), sample=False)
     print(f"microtraffic roundabout features num_envs= 1024, bare step (one action reused, no "
           f"sampling): {bare:12,.0f} agent-steps/s ({1024 * CARS / bare * 1e3:.2f} ms per step)")
+    print("main job's recipe (styled roundabout, 8 cars), lane-steps/s: env step alone | one "
+          "training worker | ratio")
+    for lanes in (1, 4, 16, 64):
+        env_rate = bench_recipe_env(lanes, seconds)
+        loop_rate = bench_training_loop(lanes, max(seconds * 3, 3.0))
+        print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
+              f"{loop_rate / env_rate:5.2f}  ({1e3 * lanes / env_rate:.2f} ms per env step)")
     if args.no_peers:
         return
     hw = bench_highway(seconds * 2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -26,3 +27,10 @@ def test_plugin() -> str:
     yield "mt-test-plugin"
     pip("uninstall", "-y", "mt-test-plugin")
     importlib.invalidate_caches()
+
+
+@pytest.fixture
+def test_seed() -> int:
+    """The seed of the learning tests: ``MICROTRAFFIC_TEST_SEED`` (default 0), so each can be
+    run with several seeds before its threshold is trusted."""
+    return int(os.environ.get("MICROTRAFFIC_TEST_SEED", "0"))

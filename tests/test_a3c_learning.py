@@ -17,13 +17,13 @@ FRAMES = 150_000
 
 
 @pytest.mark.slow
-def test_a3c_solves_cartpole():
+def test_a3c_solves_cartpole(test_seed):
     env_factory = functools.partial(make, "gym", id="CartPole-v1", num_envs=8)
-    config = A3CConfig(num_workers=2, n_steps=5, lr=1e-3, total_frames=FRAMES, seed=0)
+    config = A3CConfig(num_workers=2, n_steps=5, lr=1e-3, total_frames=FRAMES, seed=test_seed)
     trainer = A3C(env_factory, mlp_actor_critic, config, progress=False)
     result = trainer.train()
     assert result.frames >= FRAMES
-    stats = evaluate_returns(make("gym", id="CartPole-v1", num_envs=4, seed=123),
-                             trainer.global_nets[""].actor, episodes=20)
+    stats = evaluate_returns(make("gym", id="CartPole-v1", num_envs=4, seed=123 + test_seed),
+                             trainer.actor, episodes=20)
     assert stats.n == 20
     assert stats.mean >= 475, str(stats)

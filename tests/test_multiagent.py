@@ -108,7 +108,7 @@ def _garble(batch, where):
     return out
 
 
-def test_pettingzoo_plugin_with_masks_trains():
+def test_pettingzoo_plugin_with_masks_trains(test_seed):
     from torchrl.collectors import Collector
 
     env = leaving_agents()
@@ -144,7 +144,8 @@ def test_pettingzoo_plugin_with_masks_trains():
     assert not torch.isclose(loss(_garble(batch, ~mask))["loss_critic"], clean["loss_critic"])
 
     # A3C through the plugin learns the task: stepping forward is the only way out
-    config = A3CConfig(num_workers=2, n_steps=5, total_frames=600, log_interval=0.2, seed=0)
+    config = A3CConfig(num_workers=2, n_steps=5, total_frames=600, log_interval=0.2,
+                       seed=test_seed)
     trainer = A3C(leaving_agents, multiagent_mlp_actor_critic, config, progress=False,
                   logger=None)
     before = _forward_probability(trainer.global_nets["agent"].actor, env)
@@ -165,8 +166,8 @@ THRESHOLD = 0.5
 
 
 @pytest.mark.slow
-def test_multiagent_a3c_learns_vmas_navigation():
-    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, total_frames=200_000, seed=0,
+def test_multiagent_a3c_learns_vmas_navigation(test_seed):
+    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, total_frames=200_000, seed=test_seed,
                        return_window=200)
     result = A3C(navigation, multiagent_mlp_actor_critic, config, progress=False).train()
     assert len(result.returns) == 200

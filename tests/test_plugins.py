@@ -17,6 +17,7 @@ from microtraffic import envs, plugins, transforms
 from microtraffic.agents import Typology
 from microtraffic.cli import main
 from microtraffic.envs.traffic import TrafficEnv, make_roundabout, resolve_typology
+from microtraffic.sim.world import WorldConfig
 
 
 def test_builtin_gym_is_registered_by_our_own_distribution():
@@ -189,8 +190,10 @@ def test_kwargs_are_checked_from_the_signature_or_a_declaration(clash):
 
 
 def test_forwarded_kwargs_follow_the_factory_into_its_target():
-    names = plugins.forwarded_kwargs(make_roundabout, TrafficEnv, extra=("lane_width", "angles"))
+    names = plugins.forwarded_kwargs(make_roundabout, TrafficEnv, WorldConfig,
+                                     extra=("lane_width", "angles"))
     assert {"num_envs", "radius", "danger_time", "seed", "lane_width", "angles"} <= set(names)
+    assert set(names) == set(make_roundabout.accepted_kwargs)  # what the built-in declares
     assert "layout" not in names and "self" not in names  # the factory passes those itself
 
     def factory(**kwargs):

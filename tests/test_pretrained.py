@@ -5,13 +5,12 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
+from traffic_helpers import constant_driver, random_driver
 
 from microtraffic import recipes
 from microtraffic.a3c import load_checkpoint
 from microtraffic.agents import IDMParams, IDMPolicy
-from microtraffic.cli import _load_actors, main
+from microtraffic.cli import main
 from microtraffic.eval import traffic_metrics
 from microtraffic.pretrained import pretrained_path
 
@@ -22,33 +21,6 @@ def test_pretrained_model_is_small_plain_data():
     data = load_checkpoint(path)  # weights_only: no code runs
     assert data["meta"]["env"]["name"] == "roundabout"
     assert data["optimizers"] == {}
-
-
-class _Constant(nn.Module):
-    """Every car takes action ``index`` (of the typology's brake / keep / accelerate)."""
-
-    def __init__(self, index: int) -> None:
-        super().__init__()
-        self.index = index
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return torch.full(observation.shape[:-1], self.index, dtype=torch.long)
-
-
-class _Uniform(nn.Module):
-    """Every car draws its action uniformly at random."""
-
-    def __init__(self, n: int) -> None:
-        super().__init__()
-        self.n = n
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return torch.randint(0, self.n, observation.shape[:-1])
-
-
-def _car_policy(module: nn.Module) -> TensorDictModule:
-    return TensorDictModule(module, in_keys=[("car", "observation")],
-                            out_keys=[("car", "action")])
 
 
 def _env(data, seed=11, num_envs=8):
@@ -69,12 +41,12 @@ def test_pretrained_drivers_mostly_arrive():
     """More of them arrive than under any constant action or random actions, with few crashes
     (within a stated bound of IDM's) and more arrivals than IDM."""
     data = load_checkpoint(pretrained_path())
-    learned = _measure(data, lambda env: TensorDictSequential(*_load_actors(data, env).values()))
+    learned = _measure(data, lambda env: recipes.load_policy(data, env).module)
     n_actions = _env(data).full_action_spec["car", "action"].space.n
     assert n_actions == 3  # brake, keep, accelerate
-    trivial = {f"always action {a}": _measure(data, lambda env, a=a: _car_policy(_Constant(a)))
+    trivial = {f"always action {a}": _measure(data, lambda env, a=a: constant_driver(a))
                for a in range(n_actions)}
-    trivial["uniform random"] = _measure(data, lambda env: _car_policy(_Uniform(n_actions)))
+    trivial["uniform random"] = _measure(data, lambda env: random_driver(n_actions))
     idm = _measure(data, lambda env: IDMPolicy(env.base_env,
                                                 IDMParams.from_style(aggressiveness=0.5)))
     assert learned.ended > 300 and all(m.ended > 30 for m in trivial.values())
@@ -124,7 +96,7 @@ def test_cli_evaluates_the_pretrained_model(capsys):
                 "kwargs": {**data["meta"]["env"]["kwargs"], "num_envs": num_envs}}
         env = recipes.env_factory({"env": spec})()
         env.set_seed(seed)
-        policy = TensorDictSequential(*_load_actors(data, env).values())
+        policy = recipes.load_policy(data, env).module
         return traffic_metrics(env, policy, steps)["car"].to_dict()
 
     expected = direct(seed)

@@ -140,7 +140,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _start_training(out: Path) -> tuple[subprocess.Popen, list[int]]:
+def _start_training(out: Path, pushing: bool = True) -> tuple[subprocess.Popen, list[int]]:
     cmd = [sys.executable, "-m", "microtraffic.cli", "train", "gym", "id=CartPole-v1",
            "num_envs=4", "--workers", "2", "--seconds", "120", "--hidden", "16,16",
            "--out", str(out), "--no-progress"]
@@ -148,11 +148,20 @@ def _start_training(out: Path) -> tuple[subprocess.Popen, list[int]]:
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         workers = _workers_of(proc.pid)
-        if len(workers) == 2 and any(out.rglob("updates.csv")):  # both up, updates logged
+        if len(workers) == 2 and (not pushing or _updates_logged(out) > 0):
             return proc, workers
         time.sleep(0.2)
     proc.kill()
     raise AssertionError(f"training did not start: {proc.communicate()}")
+
+
+def _updates_logged(out: Path) -> float:
+    """The last ``updates`` value TorchRL's CSV logger wrote (0 before the first log)."""
+    for log in out.rglob("updates.csv"):
+        lines = log.read_text().splitlines()
+        if lines:
+            return float(lines[-1].split(",")[1])
+    return 0.0
 
 
 def _gone(pids: list[int], within: float) -> bool:
@@ -182,8 +191,10 @@ def test_a_stop_signal_saves_a_checkpoint_and_leaves_no_orphans(signals, tmp_pat
 
 
 @pytest.mark.skipif(not LINUX, reason="reads worker processes from /proc")
-def test_workers_exit_when_the_parent_is_killed(tmp_path):
-    proc, workers = _start_training(tmp_path)
+@pytest.mark.parametrize("pushing", [True, False], ids=["while-training", "during-start-up"])
+def test_workers_exit_when_the_parent_is_killed(pushing, tmp_path):
+    # during start-up a worker is still importing torch: the kernel kills it all the same
+    proc, workers = _start_training(tmp_path, pushing=pushing)
     proc.kill()
     proc.wait(timeout=10)
     assert _gone(workers, within=10), [p for p in workers if _alive(p)]

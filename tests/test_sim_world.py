@@ -57,7 +57,6 @@ def test_forced_collision_ends_both_vehicles(net):
     out = w.step(torch.zeros(2, 3))
     assert out.crashed[0, 0] and out.crashed[0, 1]
     assert not out.crashed[0, 2] and not out.crashed[1].any()
-    assert out.terms["crash"][0, :2].eq(-1).all()
     assert w.ending[0, :2].all()
     out = w.step(torch.zeros(2, 3))
     assert not w.active[0, :2].any()  # removed at the start of the next step
@@ -178,8 +177,8 @@ def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net
     w.s[0, 1], w.v[0, 1] = float(net.c_in[b, a, k]) - 5.0, 8.0  # priority car 5 m away, fast
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 3))
-    assert out.terms["danger"][0, 0] == -1 and out.terms["danger"][0, 1] == 0
-    assert out.terms["yield_violation"][0, 0] == -1 and out.terms["yield_violation"][0, 1] == 0
+    assert out.danger[0, 0] and not out.danger[0, 1]
+    assert out.yield_violation[0, 0] and not out.yield_violation[0, 1]
     assert 0.0 <= float(out.entry_gap[0, 0]) < 2.0
     assert torch.isnan(out.entry_gap[0, 1])
     # the same move with the priority car far away is neither
@@ -190,11 +189,11 @@ def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net
     w.s[0, 1], w.v[0, 1] = 1.0 + 4.5, 0.0
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 3))
-    assert out.terms["danger"][0, 0] == 0 and out.terms["yield_violation"][0, 0] == 0
+    assert not out.danger[0, 0] and not out.yield_violation[0, 0]
     assert float(out.entry_gap[0, 0]) > 2.0
 
 
-@pytest.mark.parametrize(("danger_time", "danger"), [(2.0, 0.0), (4.0, -1.0)])
+@pytest.mark.parametrize(("danger_time", "danger"), [(2.0, False), (4.0, True)])
 def test_danger_time_sets_the_gap_that_counts_as_dangerous(net, danger_time, danger):
     a, b, k = yielding_merge(net)
     w = make_world(net, n=2, envs=1, density=0.0, danger_time=danger_time)
@@ -207,10 +206,10 @@ def test_danger_time_sets_the_gap_that_counts_as_dangerous(net, danger_time, dan
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 2))
     assert 2.0 < float(out.entry_gap[0, 0]) < 4.0
-    assert float(out.terms["danger"][0, 0]) == danger
+    assert bool(out.danger[0, 0]) == danger
 
 
-def test_standing_still_on_a_clear_road_is_indecision(net):
+def test_standing_still_on_a_clear_road_is_an_event(net):
     w = make_world(net, n=2, envs=1, density=0.0)
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0, 0] = True
@@ -218,12 +217,10 @@ def test_standing_still_on_a_clear_road_is_indecision(net):
     w.s[0, 0], w.v[0, 0] = 10.0, 0.0
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 2))
-    assert out.terms["indecision"][0, 0] == -1
-    assert out.terms["speed"][0, 0] == -1  # 0 m/s against the cruise speed
+    assert out.standing[0, 0] and not out.standing[0, 1]
     w.v[0, 0] = float(w.cruise[0])
     out = w.step(torch.zeros(1, 2))
-    assert out.terms["indecision"][0, 0] == 0
-    assert out.terms["speed"][0, 0] == pytest.approx(0.0, abs=1e-5)
+    assert not out.standing[0, 0]
 
 
 def test_no_spawn_into_an_occupied_entry(net):

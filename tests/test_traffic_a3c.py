@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import pytest
 import torch
-from tensordict.nn import TensorDictSequential
-from traffic_helpers import styled_roundabout
+from traffic_helpers import constant_driver, styled_roundabout
 
 from microtraffic.a3c import A3C, A3CConfig, load_checkpoint
 from microtraffic.cli import main
@@ -34,26 +34,43 @@ def test_raster_net_is_the_papers():
     assert td["car", "state_value"].shape == (2, 3, 1)
 
 
-def _positive_ratio(actors, seed=7):
-    # sampled actions: the mode of an untrained policy is an arbitrary constant action (always
-    # brake, always accelerate), sampling it is the chance baseline
+def _drive(policy, fixed=None, seed=7):
+    """The mode of ``policy`` on 8 seeded roundabouts, 300 decisions (a fresh env per call, so
+    every driver meets the same arrivals and styles)."""
     torch.manual_seed(seed)
-    env = styled_roundabout(num_envs=8, seed=seed)
-    m = traffic_metrics(env, TensorDictSequential(*actors), steps=400, deterministic=False)["car"]
-    assert m.ended > 50
-    return m.positive_ratio
+    env = styled_roundabout(num_envs=8, seed=seed, fixed=fixed)
+    return traffic_metrics(env, policy, steps=300)["car"]
+
+
+# The main job's recipe for 500k frames (about 75 s on 2 cores). What it learns, seeds 0-2:
+# a mean return of 0.35-0.39 where the best constant driver ("always accelerate") gets 0.27,
+# and a speed that follows the target (+0.62-0.94 m/s from 4.5 to 8.5), which no constant
+# driver can; it does not yet yield better than flooring it (positive-ending 0.85-0.88 against
+# 0.87, crashes 12-15 % against 13 %): that takes minutes (the shipped model's test).
+FRAMES = 500_000
 
 
 @pytest.mark.slow
-def test_short_roundabout_run_beats_the_untrained_policy():
-    # seeds 0-2: untrained 0.01-0.04, trained 0.70-0.75
-    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, gamma=0.98, total_frames=24_000,
-                       seed=0)
-    trainer = A3C(styled_roundabout, traffic_actor_critic, config, progress=False)
-    untrained = _positive_ratio([n.actor for n in trainer.global_nets.values()])
+def test_a_short_roundabout_run_learns_what_no_constant_driver_can(test_seed):
+    constants = {a: _drive(constant_driver(a)) for a in range(3)}
+    best = max(constants.values(), key=lambda m: m.mean_return)
+    safest = max(constants.values(), key=lambda m: m.positive_ratio)
+    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, gamma=0.98, total_frames=FRAMES,
+                       seed=test_seed, checkpoint_interval=None)
+    trainer = A3C(functools.partial(styled_roundabout, 16), traffic_actor_critic, config,
+                  progress=False, logger=None)
     trainer.train()
-    trained = _positive_ratio([n.actor for n in trainer.global_nets.values()])
-    assert trained >= untrained + 0.3, (untrained, trained)
+    actor = trainer.actors["car"]
+    learned = _drive(actor)
+    slow, fast = (_drive(actor, {"target_speed": v}) for v in (4.5, 8.5))
+    assert min(learned.ended, slow.ended, fast.ended) > 100
+    report = {"learned": learned.to_dict(), "best constant": best.to_dict(),
+              "speed at 4.5 / 8.5": (slow.mean_speed, fast.mean_speed)}
+    assert learned.mean_return >= best.mean_return + 0.02, report
+    assert fast.mean_speed >= slow.mean_speed + 0.4, report  # a constant driver: + 0
+    # and no less safe than the safest constant driver
+    assert learned.positive_ratio >= safest.positive_ratio - 0.04, report
+    assert learned.crash_ratio <= safest.crash_ratio + 0.04, report
 
 
 def test_cli_trains_and_writes_a_sweep_report(tmp_path, capsys):

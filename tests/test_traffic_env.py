@@ -8,8 +8,9 @@ from torchrl.envs.utils import check_env_specs
 
 from microtraffic import envs, plugins
 from microtraffic.agents import CAR, IDMParams, IDMPolicy, Typology, idm_accel
+from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS
 from microtraffic.envs.traffic import TrafficEnv, make_roundabout
-from microtraffic.sim import NEUTRAL_WEIGHTS, REWARD_TERMS, VehicleParams
+from microtraffic.sim import VehicleParams
 
 
 @pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
@@ -146,6 +147,34 @@ def test_two_typologies_become_two_groups():
     assert env.groups == ["car", "bus"]
     check_env_specs(env)
     assert env.action_spec["bus", "action"].space.n == 3
+
+
+def test_reward_terms_follow_the_world_events():
+    env = envs.make("roundabout", num_envs=6, seed=1, density=0.5)
+    td = env.rollout(300, IDMPolicy(env), break_when_any_done=False)
+    acted, nxt = td["car", "mask"][..., None], td["next", "car"]
+    info, terms = nxt["info"], nxt["reward_terms"]
+    assert torch.equal(terms["goal"] == 1, info["arrived"])
+    assert torch.equal(terms["crash"] == -1, info["crashed"])
+    for t in ("goal", "crash", "danger", "yield_violation", "indecision", "speed"):
+        assert (terms[t][~acted] == 0).all(), t  # nobody drove there
+    assert (terms["speed"] <= 0).all() and (terms["speed"] >= -1).all()
+    assert (terms["danger"] < 0).any() or (terms["indecision"] < 0).any()  # events did fire
+
+
+def test_per_vehicle_reward_weights_in_the_input_set_the_reward():
+    env = envs.make("roundabout", num_envs=2, seed=4)
+    td = env.reset()
+    td.set(("car", "action"), torch.full((2, 8), 2, dtype=torch.long))
+    w = torch.rand(2, 8, 1, generator=torch.Generator().manual_seed(0))
+    td.set(("car", "reward_weights", "speed"), w)
+    out = env.step(td.clone())["next", "car"]
+    terms = out["reward_terms"]
+    expected = sum(NEUTRAL_WEIGHTS[t] * terms[t] for t in REWARD_TERMS if t != "speed")
+    torch.testing.assert_close(out["reward"], expected + w * terms["speed"])
+    td.set(("car", "reward_weights", "fun"), w)
+    with pytest.raises(ValueError, match="'fun'\\): unknown reward term"):
+        env.step(td.clone())
 
 
 def test_per_agent_target_speed_changes_the_speed_term():

@@ -11,12 +11,11 @@ import pytest
 import torch
 from a3c_helpers import cartpole
 from marl_helpers import two_typologies
-from tensordict.nn import TensorDictSequential
 from traffic_helpers import styled_roundabout
 
 from microtraffic import recipes
 from microtraffic.a3c import A3C, A3CConfig, export_policy, load_checkpoint
-from microtraffic.cli import _load_actors, main
+from microtraffic.cli import main
 from microtraffic.envs import make
 from microtraffic.eval import traffic_metrics
 from microtraffic.nets import mlp_actor_critic, multiagent_mlp_actor_critic, traffic_actor_critic
@@ -147,7 +146,7 @@ def test_evaluate_stochastic_samples_the_policy(tmp_path, capsys):
         torch.manual_seed(2)
         env = recipes.env_factory({"env": spec})()
         env.set_seed(2)
-        policy = TensorDictSequential(*_load_actors(data, env).values())
+        policy = recipes.load_policy(data, env).module
         m = traffic_metrics(env, policy, 150, deterministic=not stochastic)["car"]
         assert f"ended {m.ended}," in text and f"arrived {m.arrived}," in text, text
         assert re.search(rf"mean_speed {m.mean_speed:.3f}", text)
@@ -217,3 +216,16 @@ def test_the_paper_preset_trains_with_summed_losses_and_shared_rmsprop(tmp_path)
                                   "optimizer", "lr", "n_steps")} == {
         "reduction": "sum", "critic_coeff": 1.0, "entropy_coeff": 0.0, "max_grad_norm": None,
         "optimizer": "rmsprop", "lr": 7e-4, "n_steps": 7}
+
+
+def test_a_policy_is_evaluated_on_another_layout_by_overriding_env_options(capsys):
+    from microtraffic.pretrained import pretrained_path
+
+    policy = recipes.load_policy(pretrained_path(), arms=4, num_envs=2)
+    assert policy.env.base_env.world.n_entries == 4  # the recipe's env, on four arms
+    assert policy.env_spec(radius=20.0)["kwargs"]["radius"] == 20.0
+    assert main(["evaluate", "--pretrained", "--env", "arms=4", "--env", "radius=20.0",
+                 "--steps", "60", "--num-envs", "2"]) == 0
+    assert capsys.readouterr().out.startswith("car: ended")
+    assert main(["evaluate", "--pretrained", "--env", "armz=4", "--steps", "10"]) == 2
+    assert "unknown keyword argument 'armz'" in capsys.readouterr().err

@@ -90,9 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train A3C on a registered env")
-    t.add_argument("env", help="env plugin name, e.g. gym, roundabout, vmas")
+    t.add_argument("env", nargs="?", default=None,
+                   help="env plugin name, e.g. gym, roundabout, vmas (or use --recipe)")
     t.add_argument("env_kwargs", nargs="*", type=_kv, metavar="KEY=VALUE",
                    help="keyword arguments of the env factory, e.g. id=CartPole-v1 num_envs=8")
+    t.add_argument("--recipe", metavar="NAME|PATH",
+                   help="a shipped recipe (e.g. roundabout: the main job) or a .toml file: env, "
+                        "transforms, nets, A3C options and budget; flags override its values")
+    t.add_argument("--env", dest="env_set", type=_kv, action="append", default=[],
+                   metavar="KEY=VALUE", help="override one of the env's keyword arguments, "
+                                             "e.g. --env num_envs=64 (repeatable)")
     h = t.add_argument_group("A3C options (defaults in brackets; a resumed run keeps its own)")
     h.add_argument("--workers", type=int, help="worker processes, one per core [2]")
     h.add_argument("--n-steps", type=int, help="steps per segment before a push [5]")
@@ -151,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=20, help="episodes (single-agent envs)")
     e.add_argument("--steps", type=int, default=1000, help="world steps (traffic envs)")
     e.add_argument("--num-envs", type=int, default=None, help="lanes for traffic evaluation")
+    e.add_argument("--env", type=_kv, action="append", default=[], metavar="KEY=VALUE",
+                   help="override a keyword argument of the checkpoint's env, e.g. arms=4 "
+                        "radius=20 density=0.5 (another layout or demand); repeatable")
     e.add_argument("--seed", type=int, default=0, help="seed of the evaluation envs and policy")
     e.add_argument("--stochastic", action="store_true",
                    help="sample actions instead of taking the mode of the policy")
@@ -165,20 +175,42 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _recipe_from_flags(args: argparse.Namespace) -> dict[str, Any]:
-    transforms: list[list[Any]] = []
-    if args.style or args.style_range or args.style_weight:
-        style: dict[str, Any] = {"ranges": dict(args.style_range)}
-        if args.style_weight:
-            style["weights"] = dict(args.style_weight)
-        transforms.append(["style", style])
-    nets = {key: default for key, default in NETS_FLAGS.values()}
+    """The run's recipe: ``--recipe``'s (its env kwargs, nets and A3C options overridden by
+    explicit flags) or one built from the flags alone."""
+    from microtraffic import recipes
+
+    style_flags = bool(args.style or args.style_range or args.style_weight)
+    if args.recipe is not None:
+        base = recipes.load_recipe(args.recipe)
+        if args.env is not None and args.env != base["env"]["name"]:
+            raise ValueError(f"--recipe {args.recipe} trains env {base['env']['name']!r}, not "
+                             f"{args.env!r}; drop one of them")
+        if style_flags:
+            raise ValueError(f"--recipe {args.recipe} sets the transforms; to change them, edit "
+                             "a copy of the recipe and pass its path")
+    else:
+        if args.env is None and args.resume is None:
+            raise ValueError("train needs an env name or --recipe NAME")
+        transforms: list[list[Any]] = []
+        if style_flags:
+            style: dict[str, Any] = {"ranges": dict(args.style_range)}
+            if args.style_weight:
+                style["weights"] = dict(args.style_weight)
+            transforms.append(["style", style])
+        base = {"env": {"name": args.env, "kwargs": {}, "transforms": transforms},
+                "nets": {}, "a3c": {}, "budget": {}}
+    nets = {key: default for key, default in NETS_FLAGS.values()} | base["nets"]
     for dest, (key, _) in NETS_FLAGS.items():
         value = getattr(args, dest)
         if value is not None:
             nets[key] = list(value) if dest == "hidden" else (
                 not value if dest == "independent_params" else value)
-    return {"env": {"name": args.env, "kwargs": dict(args.env_kwargs), "transforms": transforms},
-            "nets": nets}
+    kwargs = base["env"]["kwargs"] | dict(args.env_kwargs) | dict(args.env_set)
+    recipe = {"env": {**base["env"], "kwargs": kwargs}, "nets": nets,
+              "a3c": base["a3c"], "budget": base["budget"]}
+    if args.recipe is not None:
+        recipe["recipe"] = base["name"]
+    return recipe
 
 
 def _check_resume_recipe(args: argparse.Namespace, saved: dict[str, Any],
@@ -186,8 +218,9 @@ def _check_resume_recipe(args: argparse.Namespace, saved: dict[str, Any],
     """A resumed run trains what the checkpoint trained: say where the command line differs."""
     where = f"--resume {args.resume}"
     env = saved.get("env", {})
-    if args.env != env.get("name"):
-        raise ValueError(f"{where} was trained on env {env.get('name')!r}, not {args.env!r}")
+    if asked["env"]["name"] not in (None, env.get("name")):
+        raise ValueError(f"{where} was trained on env {env.get('name')!r}, not "
+                         f"{asked['env']['name']!r}")
     kwargs = env.get("kwargs", {})
     for key, value in asked["env"]["kwargs"].items():
         if key not in kwargs or kwargs[key] != value:
@@ -204,9 +237,11 @@ def _check_resume_recipe(args: argparse.Namespace, saved: dict[str, Any],
                              f"{saved['nets'].get(key)!r}; drop it to resume")
 
 
-def _config(args: argparse.Namespace, saved: dict[str, Any] | None) -> Any:
-    """The run's A3CConfig: a fresh run's from flags and defaults; a resumed run's from the
-    checkpoint, with explicit flags overriding (each override is printed)."""
+def _config(args: argparse.Namespace, saved: dict[str, Any] | None,
+            recipe: dict[str, Any]) -> Any:
+    """The run's A3CConfig: a fresh run's from the defaults, the recipe's options and budget,
+    and explicit flags, in that order; a resumed run's from the checkpoint, with explicit flags
+    overriding (each override is printed)."""
     from microtraffic.a3c import A3CConfig
     from microtraffic.a3c.config import PAPER_PRESET
 
@@ -216,9 +251,12 @@ def _config(args: argparse.Namespace, saved: dict[str, Any] | None) -> Any:
         values = {field: default for field, default in HYPER.values()}
         if args.preset == "paper":
             values |= PAPER_PRESET
-        values |= explicit
+        values |= recipe["a3c"] | explicit
         if args.frames is None and args.seconds is None:
-            args.frames = DEFAULT_FRAMES
+            args.frames = recipe["budget"].get("frames")
+            args.seconds = recipe["budget"].get("seconds")
+            if args.frames is None and args.seconds is None:
+                args.frames = DEFAULT_FRAMES
         return A3CConfig(**values, total_frames=args.frames, max_seconds=args.seconds)
     if args.preset is not None:
         raise ValueError("--preset applies to a fresh run; a resumed run keeps its options "
@@ -245,10 +283,11 @@ def cmd_train(args: argparse.Namespace) -> int:
                              "written by microtraffic train); resume it from Python instead")
         _check_resume_recipe(args, data["meta"], recipe)
         recipe, saved_config = data["meta"], data["config"]
-    config = _config(args, saved_config)
-    out = args.out if args.out is not None else Path("runs") / args.env
+    config = _config(args, saved_config, recipe)
+    meta = {k: v for k, v in recipe.items() if k not in ("a3c", "budget")}  # config holds those
+    out = args.out if args.out is not None else Path("runs") / recipe["env"]["name"]
     trainer = A3C(recipes.env_factory(recipe), recipes.nets_factory(recipe), config,
-                  output_dir=out, meta=recipe,
+                  output_dir=out, meta=meta,
                   logger=None if args.logger == "none" else args.logger,
                   progress=not args.no_progress)
     if args.resume is not None:
@@ -265,24 +304,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0 if result.stop_signal is None else 128 + result.stop_signal
 
 
-def _load_actors(data: dict[str, Any], env: Any) -> dict[str, Any]:
-    from microtraffic import recipes
-    from microtraffic.a3c.checkpoint import load_nets
-    from microtraffic.a3c.sync import ActorCritic
-    from microtraffic.a3c.worker import as_learner_nets
-
-    nets = as_learner_nets(recipes.nets_factory(data["meta"])(env))
-    if set(nets) != set(data["nets"]):
-        raise ValueError(f"checkpoint nets {sorted(data['nets'])} do not match the env's "
-                         f"groups {sorted(nets)}")
-    for key, (actor, critic) in nets.items():
-        load_nets(ActorCritic(actor, critic), data["nets"][key], f"nets of {key or 'the policy'!r}")
-    return {key: actor for key, (actor, _) in nets.items()}
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
-    from tensordict.nn import TensorDictSequential
 
     from microtraffic import recipes
     from microtraffic.a3c import load_checkpoint
@@ -294,36 +317,32 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.checkpoint is None:
         raise ValueError("pass a CHECKPOINT or --pretrained")
     data = load_checkpoint(args.checkpoint)
-    recipe = data["meta"]
-    if "env" not in recipe or "nets" not in recipe:
-        raise ValueError(f"{str(args.checkpoint)!r} holds no env/nets recipe to rebuild from")
-    torch.manual_seed(args.seed)
-    env_kwargs = dict(recipe["env"]["kwargs"])
+    overrides = dict(args.env)
     if args.num_envs is not None:
-        env_kwargs["num_envs"] = args.num_envs
-    spec = {**recipe["env"], "kwargs": env_kwargs}
+        overrides["num_envs"] = args.num_envs
+    spec = recipes.env_spec_of(data, **overrides)
+    torch.manual_seed(args.seed)
     env = recipes.env_factory({"env": spec})()
     env.set_seed(args.seed)
-    actors = _load_actors(data, env)
+    policy = recipes.load_policy(data, env)
     if not recipes.is_multiagent(env):
         if args.sweep:
             raise ValueError("--sweep needs a traffic env trained with --style")
         from microtraffic.eval import evaluate_returns
 
-        stats = evaluate_returns(env, actors[""], args.episodes,
+        stats = evaluate_returns(env, policy.module, args.episodes,
                                  deterministic=not args.stochastic)
-        print(f"{recipe['env']['name']} {recipe['env']['kwargs']}: {stats}")
+        print(f"{spec['name']} {spec['kwargs']}: {stats}")
         return 0
-    policy = TensorDictSequential(*actors.values())
     if not args.sweep:
         from microtraffic.eval import traffic_metrics
 
-        for group, m in traffic_metrics(env, policy, args.steps,
+        for group, m in traffic_metrics(env, policy.module, args.steps,
                                         deterministic=not args.stochastic).items():
             print(f"{group}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
                                            for k, v in m.to_dict().items()))
         return 0
-    return _sweep_report(args, data, spec, actors, env)
+    return _sweep_report(args, data, spec, policy.actors, env)
 
 
 def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str, Any],

@@ -1,18 +1,38 @@
-"""What a worker tells the parent: the whole worker -> parent protocol, typed.
+"""The worker-parent protocol, typed: what the parent shares, and what a worker tells it.
 
-A worker sends :class:`Progress` every few seconds and exactly one final message: either
+:class:`Shared` is everything the parent hands every worker (global nets, shared optimisers,
+counters, the stop event, the message queue, the update lock). A worker sends
+:class:`Progress` every few seconds and exactly one final message: either
 :class:`Finished` (its loop ended because the budget was spent or the parent said stop) or
 :class:`Failed` (it raised; the traceback travels with it). The parent never infers success
-from silence or from a process that merely exited. All fields are plain data, so the same
-messages can cross any transport (a ``multiprocessing`` queue today).
+from silence or from a process that merely exited. The messages hold plain data only, so they
+can cross any transport (a ``multiprocessing`` queue today).
 """
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
-__all__ = ["Progress", "Finished", "Failed", "Message", "ProgressTally"]
+import torch
+
+__all__ = ["Shared", "Progress", "Finished", "Failed", "Message", "ProgressTally"]
+
+
+@dataclass
+class Shared:
+    """What the parent shares with every worker (all of it picklable under ``spawn``)."""
+
+    global_nets: dict[str, torch.nn.Module]  # ActorCritic per group
+    optimizers: dict[str, torch.optim.Optimizer]
+    frames: Any  # mp.Value("q")
+    updates: Any  # mp.Value("q"): pushes applied, counted with the optimiser steps
+    stop: Any  # mp.Event
+    queue: Any  # mp.Queue of microtraffic.a3c.messages
+    lock: Any  # mp.Lock, or None for lock-free (Hogwild!) steps
+    parent_pid: int = field(default_factory=os.getpid)
 
 
 @dataclass

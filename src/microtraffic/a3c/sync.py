@@ -9,11 +9,16 @@ trunk receives both (a per-net push would let the second overwrite the first).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
-__all__ = ["ActorCritic", "WeightCopier", "push_gradients"]
+__all__ = ["ActorCritic", "SINGLE", "WeightCopier", "as_learner_nets", "push_gradients"]
+
+SINGLE = ""  # learner key of a single-agent env (no group)
 
 
 class ActorCritic(nn.Module):
@@ -54,3 +59,21 @@ def push_gradients(local: nn.Module, global_: nn.Module) -> None:
     """
     for lp, gp in zip(local.parameters(), global_.parameters(), strict=True):
         gp.grad = lp.grad  # None stays None: the optimiser skips a parameter with no gradient
+
+
+def as_learner_nets(nets: Any) -> dict[str, tuple[TensorDictModule, TensorDictModule]]:
+    """Normalise a nets factory's result: ``(actor, critic)`` or ``{group: (actor, critic)}``."""
+    if isinstance(nets, Mapping):
+        out = dict(nets)
+    elif isinstance(nets, tuple) and len(nets) == 2:
+        out = {SINGLE: nets}
+    else:
+        raise TypeError(
+            f"nets_factory returned {type(nets).__name__}; expected (actor, critic) or a "
+            "mapping {group: (actor, critic)}"
+        )
+    for key, pair in out.items():
+        if not (isinstance(pair, tuple) and len(pair) == 2
+                and all(isinstance(m, nn.Module) for m in pair)):
+            raise TypeError(f"nets for {key or 'the env'!r} must be an (actor, critic) pair")
+    return out

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import pickle
 import queue as queue_mod
 import signal
@@ -30,12 +31,12 @@ import torch
 import torch.multiprocessing as mp
 from torchrl.envs import EnvBase
 
+from microtraffic import _lifeline
 from microtraffic.a3c.checkpoint import load_checkpoint, load_nets, save_checkpoint
 from microtraffic.a3c.config import A3CConfig
-from microtraffic.a3c.messages import Failed, Finished, Message, Progress
+from microtraffic.a3c.messages import Failed, Finished, Message, Progress, Shared
 from microtraffic.a3c.progress import make_progress
-from microtraffic.a3c.sync import ActorCritic
-from microtraffic.a3c.worker import SINGLE, Shared, as_learner_nets, run_worker
+from microtraffic.a3c.sync import SINGLE, ActorCritic, as_learner_nets
 from microtraffic.optim import make_shared_optimizer
 
 __all__ = ["A3C", "TrainResult", "WorkerError", "LOGGERS", "STOP_SIGNALS"]
@@ -337,7 +338,7 @@ class A3C:
         )
         watch = _Watch(cfg.return_window)
         procs = [
-            ctx.Process(target=run_worker, name=f"a3c-worker-{r}", daemon=True,
+            ctx.Process(target=_lifeline.run_worker, name=f"a3c-worker-{r}", daemon=True,
                         args=(r, self.env_factory, self.nets_factory, cfg, shared))
             for r in range(cfg.num_workers)
         ]
@@ -349,6 +350,7 @@ class A3C:
         self._shared = shared
         with _StopSignals() as signals:
             try:
+                os.environ[_lifeline.PARENT_ENV] = str(os.getpid())  # the workers' parent
                 for p in procs:
                     p.start()
                 solved_at = self._watch(procs, shared, watch, signals, logger, progress,

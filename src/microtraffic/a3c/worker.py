@@ -13,7 +13,7 @@ import os
 import random
 import signal
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,43 +21,21 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.objectives import ValueEstimators
 
 from microtraffic.a3c.config import A3CConfig
 from microtraffic.a3c.episodes import EpisodeReturns, LaneEpisodeEnds
-from microtraffic.a3c.messages import Failed, Finished, ProgressTally
-from microtraffic.a3c.sync import ActorCritic, WeightCopier, push_gradients
+from microtraffic.a3c.messages import Failed, Finished, ProgressTally, Shared
+from microtraffic.a3c.sync import ActorCritic, WeightCopier, as_learner_nets, push_gradients
 from microtraffic.objectives import A3CLoss
 
 EnvFactory = Callable[[], EnvBase]
 NetsFactory = Callable[[EnvBase], Any]
 
-SINGLE = ""  # learner key of a single-agent env (no group)
-
-
 class NonFiniteUpdates(RuntimeError):
     """A group's updates were non-finite ``max_bad_updates`` times in a row."""
-
-
-def as_learner_nets(nets: Any) -> dict[str, tuple[TensorDictModule, TensorDictModule]]:
-    """Normalise a nets factory's result: ``(actor, critic)`` or ``{group: (actor, critic)}``."""
-    if isinstance(nets, Mapping):
-        out = dict(nets)
-    elif isinstance(nets, tuple) and len(nets) == 2:
-        out = {SINGLE: nets}
-    else:
-        raise TypeError(
-            f"nets_factory returned {type(nets).__name__}; expected (actor, critic) or a "
-            "mapping {group: (actor, critic)}"
-        )
-    for key, pair in out.items():
-        if not (isinstance(pair, tuple) and len(pair) == 2
-                and all(isinstance(m, nn.Module) for m in pair)):
-            raise TypeError(f"nets for {key or 'the env'!r} must be an (actor, critic) pair")
-    return out
 
 
 def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModule,
@@ -67,20 +45,6 @@ def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModu
                    reduction=config.reduction, group=group or None)
     loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma)  # n-step returns
     return loss
-
-
-@dataclass
-class Shared:
-    """What the parent shares with every worker (all of it picklable under ``spawn``)."""
-
-    global_nets: dict[str, ActorCritic]
-    optimizers: dict[str, torch.optim.Optimizer]
-    frames: Any  # mp.Value("q")
-    updates: Any  # mp.Value("q"): pushes applied, counted with the optimiser steps
-    stop: Any  # mp.Event
-    queue: Any  # mp.Queue of microtraffic.a3c.messages
-    lock: Any  # mp.Lock, or None for lock-free (Hogwild!) steps
-    parent_pid: int = field(default_factory=os.getpid)
 
 
 @dataclass
@@ -156,8 +120,11 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
     actors = [lr.local.actor for lr in learners.values()]
     policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
     lanes = max(1, env.batch_size.numel())
+    # the segment is consumed (loss, backward) before the next one is collected, so the
+    # collector may refill one preallocated tensordict in place; A3C needs no trajectory ids
     collector = Collector(env, policy, frames_per_batch=config.n_steps * lanes, total_frames=-1,
-                          trust_policy=True, auto_register_policy_transforms=False)
+                          trust_policy=True, auto_register_policy_transforms=False,
+                          use_buffers=True, return_same_td=True, track_traj_ids=False)
     try:
         for learner in learners.values():
             learner.copy()  # lines 7-8: start from the global weights
@@ -240,8 +207,9 @@ def seed_everything(seed: int) -> None:
 
 def _install_worker_signals(parent_pid: int) -> Callable[[], bool]:
     """Ctrl-C goes to the parent, which tells the workers; SIGTERM/SIGHUP to a worker end its
-    loop cleanly; a worker whose parent dies exits at once (Linux: ``PR_SET_PDEATHSIG``) or at
-    the end of its segment (elsewhere: the parent pid changes). Returns "should I stop?"."""
+    loop cleanly; a worker whose parent dies is killed with it (Linux: ``PR_SET_PDEATHSIG``, set
+    by :mod:`microtraffic._lifeline` at start-up) or stops at the end of its segment (the
+    parent pid changes). Returns "should I stop?"."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     asked: list[int] = []
 
@@ -251,16 +219,5 @@ def _install_worker_signals(parent_pid: int) -> Callable[[], bool]:
     signal.signal(signal.SIGTERM, ask_stop)
     if hasattr(signal, "SIGHUP"):
         signal.signal(signal.SIGHUP, ask_stop)
-    _die_with_parent()
+    # microtraffic._lifeline bound the process to its parent when it started (Linux)
     return lambda: bool(asked) or os.getppid() != parent_pid
-
-
-def _die_with_parent() -> None:
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the parent-pid check still applies
-        pass

@@ -20,6 +20,9 @@ from torch import Tensor
 
 from microtraffic.sim.interaction import Interaction
 
+COURTESY_BRAKE = 1.0  # m/s^2 a priority vehicle may be asked to brake for one clearing a junction
+COURTESY_MARGIN = 2.0  # m of that stop's room to spare
+
 
 @dataclass(frozen=True)
 class IDMParams:
@@ -76,6 +79,13 @@ def _free_and_follow(v, v0, gap, dv, p: IDMParams, s0):
     return p.accel * (free - torch.where(torch.isinf(gap), 0.0, inter))
 
 
+def _gentle_stop(d_stop: Tensor, v: Tensor) -> Tensor:
+    """Whether a vehicle ``d_stop`` m before its stop line at ``v`` m/s can still stop there
+    braking at most ``COURTESY_BRAKE`` (one test for every driver, so that a vehicle clearing a
+    junction and the priority vehicle it makes wait agree)."""
+    return d_stop > v * v / (2 * COURTESY_BRAKE) + COURTESY_MARGIN
+
+
 def idm_accel(
     inter: Interaction,
     v: Tensor,
@@ -93,17 +103,24 @@ def idm_accel(
     t_gap = torch.where(headway < params.t_followup, params.t_followup, params.t_critical)
     # never accept a gap shorter than the time needed to clear the conflict point (+1 s)
     vi = v[:, :, None, None]
-    d_clear = (inter.d_point + length[None, :, None, None] + 2.0).clamp_min(0.0)
+    d_clear = torch.maximum(inter.d_point + length[None, :, None, None] + 2.0, inter.d_exit)
+    d_clear = d_clear.clamp_min(0.0)
     t_clear = (torch.sqrt(vi * vi + 2 * params.accel * d_clear) - vi) / params.accel
-    t_need = torch.maximum(t_gap[:, :, None, None], t_clear + 1.0)
-    # a priority vehicle standing at its own stop line is waiting for someone else; it will
-    # not enter while this one occupies the junction, so its gap is free
-    waiting = inter.other_before & (v[:, None, :, None] < params.waiting_speed)
+    t_need = torch.maximum(t_gap[:, :, None, None], t_clear + 0.5)
+    vj = v[:, None, :, None]
     # past the point where a comfortable stop is possible, a driver goes on if it still clears
     # the zone in time, instead of braking into it
     committed = inter.d_stop < vi * vi / (2 * params.comfort_brake) + 0.5
     goes_on = committed & (inter.other_time > t_clear + 0.5)
-    reject = inter.yields & inter.other_coming & ~waiting & (inter.other_time < t_need) & ~goes_on
+    at_line = inter.yields & inter.other_coming & (inter.other_time < t_need) & ~goes_on
+    # a driver who has entered the junction clears it: it waits at a further line only for a
+    # priority vehicle that could not stop gently before its own line and would arrive before
+    # the zone is clear (a vehicle can appear at the end of a short arm at any moment; stopping
+    # inside the junction would block the stream already crossed). ``_gentle_stop`` is the same
+    # test the priority vehicle makes below, so both agree on who goes.
+    inside = (inter.yields & inter.other_coming & ~_gentle_stop(inter.other_d_stop, vj)
+              & (inter.other_time < t_clear + 1.0))
+    reject = torch.where(inter.in_junction[:, :, None, None], inside, at_line)
     # the stop lines within ``block_length`` of the first one ahead form one junction: enter
     # only when all of them are free, so that nobody waits inside it (no gridlock)
     # a slow vehicle that crept a little over its line still counts as waiting there
@@ -112,15 +129,25 @@ def idm_accel(
     first = torch.where(ahead, inter.d_stop, torch.inf).amin((-1, -2))
     in_block = ahead & (inter.d_stop <= first[:, :, None, None] + params.block_length)
     # another vehicle that can no longer stop before its own line will enter: treat it as
-    # already inside (a priority vehicle does not start in front of it)
-    vj = v[:, None, :, None]
+    # already inside (a priority vehicle does not start in front of it); so is a vehicle that
+    # clears the junction towards this conflict, if this one can stop gently for it
     unstoppable = inter.other_before & (inter.other_d_stop < vj * vj / (2 * params.comfort_brake))
     unstoppable &= vj > 0.5
-    blocked = (in_block & (reject | inter.other_occ | unstoppable)).flatten(2).any(-1)
+    clearing = (inter.other_in_junction & inter.other_before & ~inter.yields
+                & (inter.other_d_stop < params.block_length) & _gentle_stop(inter.d_stop, vi))
+    hold = (in_block & (inter.other_occ | unstoppable | clearing)).flatten(2).any(-1)
     # ... and only when the road beyond it is free (a slow leader would leave us in the zone)
     far = torch.where(in_block, inter.d_point, -torch.inf).amax((-1, -2))
     exit_free = inter.leader_gap > far + length + params.min_gap
-    blocked |= torch.isfinite(far) & ~exit_free & (inter.leader_speed < params.exit_speed)
+    hold |= torch.isfinite(far) & ~exit_free & (inter.leader_speed < params.exit_speed)
+    rejected = in_block & reject
+    # a priority vehicle standing before its line is not waited for when it is held up itself
+    # (it will not start while this one crosses): without that, two drivers could wait for
+    # each other; with it only for the held-up ones, a lower-priority driver does not take
+    # every gap that a standing priority driver was about to take
+    blocked_alone = hold | rejected.flatten(2).any(-1)
+    held_up = inter.other_before & (vj < params.waiting_speed) & blocked_alone[:, None, :, None]
+    blocked = hold | (rejected & ~held_up).flatten(2).any(-1)
     d = torch.where(blocked, first, torch.inf)
     a_stop = _free_and_follow(v, v0, d, v, params, params.stop_gap)
     return torch.minimum(a_follow, a_stop)
@@ -156,10 +183,15 @@ class IDMPolicy(TensorDictModuleBase):
     def _group_params(self, values: Tensor) -> IDMParams:
         """Plan braking within what the action set can deliver (e.g. a bus braking at most
         1.5 m/s^2 must plan gentler stops than the model's default)."""
+        params = self.params
         strongest = -float(values.min())
-        if 0 < strongest < self.params.comfort_brake:
-            return replace(self.params, comfort_brake=0.8 * strongest)
-        return self.params
+        if 0 < strongest < params.comfort_brake:
+            params = replace(params, comfort_brake=0.8 * strongest)
+        # and judge gaps by the acceleration it can actually reach (a truck: 0.6 m/s^2)
+        fastest = float(values.max())
+        if 0 < fastest < params.accel:
+            params = replace(params, accel=fastest)
+        return params
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         env, w = self.env, self.env.world

@@ -15,10 +15,12 @@ metric ever sees a transition of an empty slot.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -27,16 +29,21 @@ from torchrl.envs import EnvBase
 from microtraffic import plugins
 from microtraffic.agents.idm import IDMParams, idm_accel
 from microtraffic.agents.typologies import Typology, validate_actions
+from microtraffic.envs import passive
+from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS, combine, reward_terms
 from microtraffic.sim import layouts
-from microtraffic.sim.features import features, num_features
+from microtraffic.sim.draw import top_view
+from microtraffic.sim.features import OWN_STATE, features, num_features, numeric
 from microtraffic.sim.network import Network, RoadNetwork
-from microtraffic.sim.world import NEUTRAL_WEIGHTS, REWARD_TERMS, World
+from microtraffic.sim.world import World, WorldConfig
 
+WORLD_OPTIONS = {f.name for f in dataclasses.fields(WorldConfig)}
 OBS_MODES = ("features", "raster")
 ACTION_MODES = ("discrete", "continuous")
 INFO_FLAGS = ("arrived", "crashed", "timed_out")
 INFO_VALUES = ("speed", "travel_time", "entry_gap")
-RASTER_NUMERIC = 4
+RASTER_NUMERIC = len(OWN_STATE)
+STYLE_LOW, STYLE_HIGH = np.array([40, 90, 230]), np.array([230, 50, 40])  # render: blue, red
 
 
 def resolve_typology(name: str | Typology) -> Typology:
@@ -71,9 +78,16 @@ class TrafficEnv(EnvBase):
     """Batched traffic environment on any compiled layout (see the module docstring).
 
     ``layout`` is a :class:`~microtraffic.sim.network.Network` or a
-    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here). ``dt`` is both the
-    physics step and the decision interval; ``danger_time`` and ``violation_brake`` set when the
-    ``danger`` and ``yield_violation`` terms fire (see :mod:`microtraffic.sim.world`).
+    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here). The world's rules
+    are ``world`` (a :class:`~microtraffic.sim.world.WorldConfig`), or its fields given as
+    keyword arguments (``dt``, ``density``, ``max_vehicle_steps``, ``spawn_speed``,
+    ``danger_time``, ``violation_brake``: defined once, there); the
+    reward is :mod:`microtraffic.envs.reward`'s, with ``reward_weights`` as the env-wide
+    weights, overridden per vehicle by an input ``(group, "reward_weights", term)``.
+    ``background`` slots are driven by IDM (``background_driver``), or, given
+    ``background_policy`` (a checkpoint path or ``"pretrained"``), by that frozen learned policy
+    with the fixed ``background_style``: passive agents, which act but are no agents of the
+    env and so send no updates (:mod:`microtraffic.envs.passive`).
     """
 
     def __init__(
@@ -83,24 +97,22 @@ class TrafficEnv(EnvBase):
         num_envs: int = 1,
         typologies: Mapping[str | Typology, int] | None = None,
         obs_mode: str = "features",
-        dt: float = 0.2,
-        density: float = 0.3,
-        max_vehicle_steps: int = 300,
+        world: WorldConfig | None = None,
         action_mode: str = "discrete",
         actions: Sequence[float] | Mapping[str, Sequence[float]] | None = None,
         background: Mapping[str | Typology, int] | None = None,
         background_driver: IDMParams | None = None,
+        background_policy: str | None = None,
+        background_style: Mapping[str, float] | None = None,
         reward_weights: Mapping[str, float] | None = None,
         max_steps: int | None = None,
         neighbours: int = 4,
         raster_size: int = 84,
         raster_extent: float = 50.0,
         raster_frames: int = 4,
-        spawn_speed: float = 5.0,
-        danger_time: float = 2.0,
-        violation_brake: float = 3.0,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        **world_options: Any,
     ) -> None:
         if obs_mode not in OBS_MODES:
             raise ValueError(f"unknown obs_mode {obs_mode!r}; expected one of {list(OBS_MODES)}")
@@ -116,6 +128,15 @@ class TrafficEnv(EnvBase):
         if not learners:
             raise ValueError("typologies must name at least one learning typology")
         extra = _counts(background, "background")
+        if world is None:
+            unknown = sorted(set(world_options) - WORLD_OPTIONS)
+            if unknown:
+                raise TypeError(f"TrafficEnv.__init__() got an unexpected keyword argument "
+                                f"{unknown[0]!r}")
+            world = WorldConfig(**world_options)
+        elif world_options:
+            raise ValueError(f"pass world= or the world options {sorted(world_options)}, "
+                             "not both")
         weights = dict(NEUTRAL_WEIGHTS)
         for k, w in (reward_weights or {}).items():
             if k not in REWARD_TERMS:
@@ -133,6 +154,9 @@ class TrafficEnv(EnvBase):
         self.neighbours = int(neighbours)
         self.reward_weights = weights
         self.background_driver = background_driver or IDMParams()
+        # passive agents: background slots driven by a frozen learned policy instead of IDM
+        self.background_policy = passive.resolve(background_policy, background_style)
+        self._features: torch.Tensor | None = None  # the last step's features, all slots
         self.groups: list[str] = [
             k.name if isinstance(k, Typology) else k for k in learners
         ]
@@ -165,19 +189,8 @@ class TrafficEnv(EnvBase):
         self._gen = torch.Generator(device=device)
         self._gen.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item())
                               if seed is None else int(seed))
-        self.world = World(
-            net,
-            slot_params,
-            num_envs,
-            dt=dt,
-            density=density,
-            max_vehicle_steps=max_vehicle_steps,
-            spawn_speed=spawn_speed,
-            danger_time=danger_time,
-            violation_brake=violation_brake,
-            device=device,
-            generator=self._gen,
-        )
+        self.world = World(net, slot_params, num_envs, world, device=device,
+                           generator=self._gen)
         self.action_values = {
             g: torch.tensor(t.actions, dtype=torch.float32, device=device)
             for g, t in self.typologies.items()
@@ -189,7 +202,6 @@ class TrafficEnv(EnvBase):
             self.raster = Rasterizer(
                 self.world, size=raster_size, extent=raster_extent, frames=raster_frames
             )
-        self._last_action = torch.zeros(num_envs, self.world.N, device=device)
         self._last: TensorDictBase | None = None
         self._make_specs()
 
@@ -275,10 +287,6 @@ class TrafficEnv(EnvBase):
         spawned = self.world.reset(envs)
         if self.raster is not None:
             self.raster.reset(envs)
-        if envs is None:
-            self._last_action.zero_()
-        else:
-            self._last_action[envs] = 0.0
         E, N = self.num_envs, self.world.N
         zeros = torch.zeros(E, N, device=self.device)
         false = torch.zeros(E, N, dtype=torch.bool, device=self.device)
@@ -323,17 +331,42 @@ class TrafficEnv(EnvBase):
                 w.target_speed[:, sl] = target.reshape(self.num_envs, -1).to(w.target_speed)
         if w.N > self.n_learner_slots:
             bg = slice(self.n_learner_slots, w.N)
-            ia = idm_accel(w.interaction, w.v, w.target_speed, w.length, self.background_driver)
-            accel[:, bg] = ia[:, bg]
+            if self.background_policy is None:
+                ia = idm_accel(w.interaction, w.v, w.target_speed, w.length,
+                               self.background_driver)
+                accel[:, bg] = ia[:, bg]
+            else:
+                feats = self._features if self._features is not None else features(
+                    w, self.neighbours)
+                accel[:, bg] = self.background_policy.accelerations(feats[:, bg],
+                                                                    w.active[:, bg])
         return accel
+
+    def _weights(self, tensordict: TensorDictBase) -> dict[str, float | torch.Tensor]:
+        """The env's weights, with the per-vehicle ones an input carries (a driving style's)."""
+        weights: dict[str, float | torch.Tensor] = dict(self.reward_weights)
+        for g in self.groups:
+            given = tensordict.get((g, "reward_weights"), None)
+            if given is None:
+                continue
+            sl = self.group_slices[g]
+            for term in given.keys():
+                if term not in weights:
+                    raise ValueError(f"({g!r}, 'reward_weights', {term!r}): unknown reward "
+                                     f"term; expected some of {list(REWARD_TERMS)}")
+                base = weights[term]
+                full = (base.clone() if isinstance(base, torch.Tensor) else
+                        torch.full((self.num_envs, self.world.N), base, device=self.device))
+                full[:, sl] = given.get(term).reshape(self.num_envs, -1)
+                weights[term] = full
+        return weights
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         w = self.world
         accel = self._accelerations(tensordict)
         out = w.step(accel)
-        self._last_action = torch.where(out.acted, accel, torch.zeros_like(accel))
-        terms = out.terms
-        reward = sum(self.reward_weights[t] * terms[t] for t in REWARD_TERMS)
+        terms = reward_terms(out, w.v, w.target_speed)
+        reward = combine(terms, self._weights(tensordict))
         root_trunc = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         truncated = out.timed_out
         if self.max_steps is not None:
@@ -363,10 +396,10 @@ class TrafficEnv(EnvBase):
         # its end is masked unless a new vehicle spawned there.
         present, valid = w.active, w.alive()
         if self.obs_mode == "features":
-            obs = features(w, self.neighbours)
+            obs = self._features = features(w, self.neighbours)
             pixels = None
         else:
-            obs = self._numeric()
+            obs = numeric(w)
             pixels = self.raster.render(slice(0, self.n_learner_slots), advance=advance)
         data: dict[str, Any] = {}
         for g in self.groups:
@@ -409,25 +442,25 @@ class TrafficEnv(EnvBase):
         data["truncated"] = root_truncated
         return TensorDict(data, batch_size=[E], device=self.device)
 
-    def _numeric(self) -> torch.Tensor:
-        w = self.world
-        out = torch.stack(
-            [
-                w.v / 10.0,
-                self._last_action / 3.0,
-                (w.remaining() / 100.0).clamp(-1.0, 2.0),
-                w.age.float() / w.max_vehicle_steps,
-            ],
-            -1,
-        )
-        return torch.where(w.active[..., None], out, torch.zeros_like(out))
-
     # ------------------------------------------------------------------ rendering
-    def render(self, env_index: int = 0, size: int = 512, style: torch.Tensor | None = None):
-        """RGB top view ``[size, size, 3]`` uint8 of environment ``env_index``."""
-        from microtraffic.eval.render import render_top_view
-
-        return render_top_view(self, env_index=env_index, size=size, style=style)
+    def render(self, env_index: int = 0, size: int = 512,
+               style: torch.Tensor | Sequence[float] | None = None) -> np.ndarray:
+        """RGB top view ``[size, size, 3]`` uint8 of world ``env_index``: vehicles in their
+        typology's colour, or, given ``style`` (one value in [0, 1] per learner slot of all
+        groups, or ``[E, slots]``), learning vehicles from blue (0) to red (1)."""
+        typologies = {**self.typologies, **self.background_typologies}
+        colours = np.array([typologies[n].colour for n in self.slot_typology], np.uint8)
+        if style is not None:
+            sv = torch.as_tensor(style, dtype=torch.float32)
+            if sv.ndim == 2:
+                sv = sv[env_index]
+            sv = sv.reshape(-1).cpu().numpy()
+            if sv.shape[0] != self.n_learner_slots:
+                raise ValueError(f"style must hold {self.n_learner_slots} values (learner "
+                                 f"slots), got {sv.shape[0]}")
+            v = np.clip(np.nan_to_num(sv, nan=0.5), 0.0, 1.0)[:, None]
+            colours[: self.n_learner_slots] = ((1 - v) * STYLE_LOW + v * STYLE_HIGH)
+        return top_view(self.world, env_index, size, colours)
 
 
 def _layout_kwargs(kw: dict[str, Any], names: Sequence[str]) -> dict[str, Any]:
@@ -467,9 +500,9 @@ def make_intersection(
 
 # what the factories take through **kwargs, so a misspelt name fails before anything is built
 make_roundabout.accepted_kwargs = plugins.forwarded_kwargs(  # type: ignore[attr-defined]
-    make_roundabout, TrafficEnv, extra=("lane_width", "angles"))
+    make_roundabout, TrafficEnv, WorldConfig, extra=("lane_width", "angles"))
 make_intersection.accepted_kwargs = plugins.forwarded_kwargs(  # type: ignore[attr-defined]
-    make_intersection, TrafficEnv, extra=("lane_width",))
+    make_intersection, TrafficEnv, WorldConfig, extra=("lane_width",))
 
 _CACHE: dict[tuple, Network] = {}
 

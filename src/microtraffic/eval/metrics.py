@@ -2,8 +2,9 @@
 
 Per agent group, over a fixed number of world steps: the positive-ending ratio (arrived /
 ended), crash and timeout ratios, mean speed over the vehicle-steps on the road, mean travel
-time of the vehicles that arrived, the mean accepted gap at the conflict-zone entry, and the
-throughput in vehicles per minute and environment.
+time of the vehicles that arrived, the mean accepted gap at the conflict-zone entry, the
+throughput in vehicles per minute and environment, and the mean return of the vehicles that
+ended (the reward the policy was trained on, e.g. the style reward).
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from microtraffic.a3c.episodes import EpisodeReturns
 
 
 @dataclass
@@ -31,6 +34,7 @@ class TrafficMetrics:
     mean_travel_time: float
     mean_entry_gap: float
     throughput_per_min: float
+    mean_return: float = math.nan
 
     @property
     def positive_ratio(self) -> float:
@@ -50,14 +54,18 @@ class TrafficMetrics:
 
 
 class _Tally:
-    def __init__(self) -> None:
+    def __init__(self, group: str) -> None:
         self.ended = self.arrived = self.crashed = self.timed_out = 0
         self.steps = 0
         self.speed = 0.0
         self.travel: list[torch.Tensor] = []
         self.gaps: list[torch.Tensor] = []
+        self.returns = EpisodeReturns((group, "reward"))
+        self.ended_returns: list[float] = []
 
-    def add(self, nxt: Any, acted: torch.Tensor) -> None:
+    def add(self, td: Any, group: str) -> None:
+        nxt, acted = td["next", group], td[group, "mask"]
+        self.ended_returns += self.returns.update(td.unsqueeze(-1))  # a one-step segment
         info = nxt["info"]
         done = nxt["done"].squeeze(-1)
         self.ended += int(done.sum())
@@ -81,6 +89,8 @@ class _Tally:
             mean_travel_time=float(travel.mean()) if travel.numel() else math.nan,
             mean_entry_gap=float(gaps.mean()) if gaps.numel() else math.nan,
             throughput_per_min=self.arrived / minutes if minutes else math.nan,
+            mean_return=(sum(self.ended_returns) / len(self.ended_returns)
+                         if self.ended_returns else math.nan),
         )
 
 
@@ -99,14 +109,14 @@ def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 100
     groups = groups or agent_groups(env)
     dt = float(getattr(env, "dt", None) or env.base_env.dt)
     lanes = max(1, env.batch_size.numel())
-    tallies = {g: _Tally() for g in groups}
+    tallies = {g: _Tally(g) for g in groups}
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with torch.no_grad(), set_exploration_type(mode):
         td = env.reset()
         for _ in range(steps):
             td, td_next = env.step_and_maybe_reset(policy(td))
             for g in groups:
-                tallies[g].add(td["next", g], td[g, "mask"])
+                tallies[g].add(td, g)
             td = td_next
     minutes = steps * dt / 60.0 * lanes
     return {g: t.result(minutes) for g, t in tallies.items()}

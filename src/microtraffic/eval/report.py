@@ -30,7 +30,7 @@ PLOTTED = (
     ("throughput_per_min", "throughput (veh/min/env)"),
 )
 TABLE = ("positive_ratio", "crash_ratio", "timeout_ratio", "mean_speed", "mean_travel_time",
-         "mean_entry_gap", "throughput_per_min")
+         "mean_entry_gap", "throughput_per_min", "mean_return")
 
 
 Ranges = Mapping[str, Sequence[float]]

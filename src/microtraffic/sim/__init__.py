@@ -1,4 +1,4 @@
-"""Vectorised microscopic traffic simulator in pure torch (no RL imports).
+"""Vectorised microscopic traffic simulator in pure torch (no RL imports, no rewards).
 
 Layouts are built with :class:`RoadNetwork` and compiled into a :class:`Network`; a
 :class:`World` steps ``[num_envs, n_slots]`` vehicles along their routes on any device.
@@ -16,14 +16,12 @@ from microtraffic.sim.layouts import (
 )
 from microtraffic.sim.network import Lane, Network, RoadNetwork
 from microtraffic.sim.vehicle import VehicleParams
-from microtraffic.sim.world import NEUTRAL_WEIGHTS, REWARD_TERMS, StepOutput, World
+from microtraffic.sim.world import StepOutput, World
 
 __all__ = [
     "Interaction",
     "Lane",
-    "NEUTRAL_WEIGHTS",
     "Network",
-    "REWARD_TERMS",
     "RoadNetwork",
     "StepOutput",
     "VehicleParams",

@@ -24,6 +24,31 @@ from microtraffic.sim.world import World
 
 OWN_FEATURES = 8
 PER_NEIGHBOUR = 7
+# the vehicle's own state, shared by both observation modes (the raster's numeric vector is
+# exactly these, in this order)
+OWN_STATE = ("speed", "accel", "remaining", "age")
+V_REF = 10.0  # m/s
+A_REF = 3.0  # m/s^2
+REMAINING_REF = 100.0  # m
+
+
+def own_state(world: World, v_ref: float = V_REF) -> dict[str, Tensor]:
+    """Speed / ``v_ref``, realised acceleration / 3, distance to the goal / 100 (in [-1, 2]) and
+    elapsed time / time limit, each ``[E, N]``: one definition for both observation modes."""
+    return {
+        "speed": world.v / v_ref,
+        "accel": world.accel / A_REF,
+        "remaining": (world.remaining() / REMAINING_REF).clamp(-1.0, 2.0),
+        "age": world.age.float() / world.max_vehicle_steps,
+    }
+
+
+def numeric(world: World) -> Tensor:
+    """The raster mode's numeric observation ``[E, N, len(OWN_STATE)]`` (zeros for empty
+    slots)."""
+    state = own_state(world)
+    out = torch.stack([state[k] for k in OWN_STATE], -1)
+    return torch.where(world.active[..., None], out, torch.zeros_like(out))
 
 
 def num_features(k: int) -> int:
@@ -36,7 +61,7 @@ def _time_to(dist: Tensor, speed: Tensor, t_ref: float) -> Tensor:
     return (dist / speed.clamp_min(1.0) / t_ref).clamp(-1.0, 1.0)
 
 
-def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0,
+def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0,
              t_ref: float = 10.0) -> Tensor:
     """Feature observation ``[E, N, 8 + 7 k]`` (zeros for empty slots)."""
     it = world.interaction
@@ -53,15 +78,16 @@ def features(world: World, k: int = 4, v_ref: float = 10.0, d_ref: float = 50.0,
     ahead = it.valid & (it.d_point > -0.5)
     d_pt = torch.where(ahead, it.d_point, torch.inf)
     d_next_k = d_pt[..., 0] if d_pt.shape[-1] == 1 else d_pt.amin(-1)  # [E, N, N]
+    state = own_state(world, v_ref)
     own = [
-        world.v / v_ref,
-        world.accel / 3.0,
+        state["speed"],
+        state["accel"],
         torch.where(torch.isinf(d_next), 1.0, (d_next / d_ref).clamp(-1.0, 1.0)),
         yield_next.float(),
         torch.where(torch.isinf(it.leader_gap), 1.0, (it.leader_gap / d_ref).clamp(-1.0, 1.0)),
         it.leader_speed / v_ref,
-        (world.remaining() / 100.0).clamp(-1.0, 2.0),
-        world.age.float() / world.max_vehicle_steps,
+        state["remaining"],
+        state["age"],
     ]
     # neighbours: for each j, the conflict with the smallest own distance
     if d_pt.shape[-1] == 1:

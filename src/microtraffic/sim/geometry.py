@@ -131,3 +131,46 @@ def rectangles_overlap(
     n = heading.shape[-1]
     eye = torch.eye(n, dtype=torch.bool, device=heading.device)
     return out & ~eye
+
+
+def stamp(raster: Tensor, pts: Tensor, radius: float, origin: Tensor, res: float) -> None:
+    """Mark every cell of ``raster [H, W]`` within ``radius`` (m) of any of ``pts [P, 2]``
+    (cell ``[i, j]`` covers ``origin + res * (j, i)``): lanes and lines drawn as disks along
+    densely resampled points, for the rasters and the top view alike."""
+    H, W = raster.shape
+    r = math.ceil(radius / res)
+    off = torch.arange(-r, r + 1)
+    oy, ox = torch.meshgrid(off, off, indexing="ij")
+    keep = (ox**2 + oy**2) * res * res <= radius * radius + 1e-9
+    ox, oy = ox[keep], oy[keep]
+    cx = ((pts[:, 0] - origin[0]) / res).round().long()
+    cy = ((pts[:, 1] - origin[1]) / res).round().long()
+    xs = (cx[:, None] + ox[None]).reshape(-1)
+    ys = (cy[:, None] + oy[None]).reshape(-1)
+    ok = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
+    raster[ys[ok], xs[ok]] = 1
+
+
+
+def rectangles_overlap_paired(
+    center_a: Tensor, heading_a: Tensor, half_length_a: Tensor | float,
+    half_width_a: Tensor | float, center_b: Tensor, heading_b: Tensor,
+    half_length_b: Tensor | float, half_width_b: Tensor | float,
+) -> Tensor:
+    """Whether rectangle ``a`` overlaps rectangle ``b``, element-wise: centres ``[..., 2]``,
+    headings and half sizes broadcastable to ``[...]`` (separating-axis test). The paired form
+    of :func:`rectangles_overlap`, for sweeping one footprint along a route against another
+    route's swept path."""
+    ca, sa = heading_a.cos(), heading_a.sin()
+    cb, sb = heading_b.cos(), heading_b.sin()
+    d = center_b - center_a
+    dx, dy = d[..., 0], d[..., 1]
+    uu = (ca * cb + sa * sb).abs()  # a's forward against b's forward
+    un = (sa * cb - ca * sb).abs()  # a's forward against b's normal
+    nn = uu
+    nu = un
+    sep = (dx * ca + dy * sa).abs() >= half_length_a + half_length_b * uu + half_width_b * un
+    sep |= (dy * ca - dx * sa).abs() >= half_width_a + half_length_b * nu + half_width_b * nn
+    sep |= (dx * cb + dy * sb).abs() >= half_length_b + half_length_a * uu + half_width_a * nu
+    sep |= (dy * cb - dx * sb).abs() >= half_width_b + half_length_a * un + half_width_a * nn
+    return ~sep

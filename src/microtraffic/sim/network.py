@@ -21,9 +21,10 @@ at a crossing, the crossing lane with the higher ``priority``. Ties go to the la
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import torch
 from torch import Tensor
@@ -31,6 +32,7 @@ from torch import Tensor
 from microtraffic.sim.geometry import (
     _as_points,
     cumulative_length,
+    rectangles_overlap_paired,
     resample,
     segment_intersections,
 )
@@ -177,6 +179,8 @@ class Network:
     c_yield: Tensor  # [R, R, K] bool, the first route gives way
     lane_capacity_m: float = 0.0
     extras: dict = field(default_factory=dict)
+    c_kind: Tensor | None = None  # [R, R, K] int8: CROSS, MERGE or DIVERGE
+    lane_yield: Tensor | None = None  # [lanes, lanes] bool: lane a gives way to lane b
 
     @property
     def num_routes(self) -> int:
@@ -194,17 +198,17 @@ class Network:
         kw["extras"] = {}
         return Network(**kw)
 
-    def conflict_pack(self) -> tuple[Tensor, Tensor]:
-        """Conflict tables packed as ``[3, R * R, K]`` floats (stop line, point, zone exit) and
-        bools (valid, yields, merge), so the step gathers each with one ``index_select``."""
-        pack = self.extras.get("conflict_pack")
-        if pack is None or pack[0].device != self.c_in.device:
-            R, K = self.num_routes, self.c_valid.shape[-1]
-            f = torch.stack([self.c_in, self.c_point, self.c_out]).reshape(3, R * R, K)
-            b = torch.stack([self.c_valid, self.c_yield, self.c_merge]).reshape(3, R * R, K)
-            pack = (f.contiguous(), b.contiguous())
-            self.extras["conflict_pack"] = pack
-        return pack
+    def conflict_tables(self, lengths: Sequence[float]) -> ConflictTables:
+        """The compiled zones as :class:`ConflictTables` for vehicles of the given lengths
+        (not grown for their footprints: :func:`vehicle_conflicts` does that)."""
+        C = len(lengths)
+        L = torch.tensor([float(x) for x in lengths], device=self.c_in.device)
+        ego = L[:, None, None, None, None].expand(C, C, *self.c_in.shape)
+        exit_ = torch.where(self.c_merge, self.c_point, self.c_out + ego)
+        diverge = (self.c_kind == DIVERGE) & self.c_valid
+        return ConflictTables(
+            *(x.expand(C, C, *x.shape) for x in (self.c_valid, self.c_point, self.c_in)),
+            exit_, *(x.expand(C, C, *x.shape) for x in (self.c_merge, self.c_yield, diverge)))
 
     def route_conflicts(self) -> tuple[Tensor, Tensor]:
         """Per route, the sorted arc positions of its conflict points ``[R, M]`` (padded with
@@ -241,6 +245,246 @@ class Network:
         return out
 
 
+# Swept-path conflicts of vehicles of given sizes (see ``vehicle_conflicts``)
+FOOTPRINT_MARGIN = 0.3  # m added around every body, lengthwise and sideways, when testing contact
+STOP_MARGIN = 1.0  # m between a stop line and first contact: room for a waiting vehicle's creep
+CONFLICT_WINDOW = 30.0  # m of the other route around its conflict point that form its swept path
+
+
+@dataclass
+class ConflictTables:
+    """Conflict tables per pair of vehicle sizes, ``[C, C, R, R, K]``: size class of the ego
+    vehicle, of the other vehicle, their routes, conflicts. As :class:`Network`'s ``c_*``,
+    except ``exit``: the front position at which the ego vehicle has left the zone (its rear
+    past ``c_out`` at a crossing or diverge, its front past the point at a merge)."""
+
+    valid: Tensor
+    point: Tensor
+    c_in: Tensor
+    exit: Tensor
+    merge: Tensor
+    yields: Tensor
+    diverge: Tensor
+
+    def pack(self) -> tuple[Tensor, Tensor]:
+        """``[3, C * C * R * R, K]`` floats (stop line, point, exit) and bools (valid, yields,
+        diverge), gathered by the step with one ``index_select`` each."""
+        K = self.valid.shape[-1]
+        f = torch.stack([self.c_in, self.point, self.exit]).reshape(3, -1, K)
+        b = torch.stack([self.valid, self.yields, self.diverge]).reshape(3, -1, K)
+        return f.contiguous(), b.contiguous()
+
+    def to(self, device: torch.device | str) -> ConflictTables:
+        return ConflictTables(*(getattr(self, f.name).to(device) for f in fields(self)))
+
+    def junctions(self) -> tuple[Tensor, Tensor]:
+        """Per ego size and route, the junctions it passes: ``[C, R, M]`` start (its first
+        give-way line there, plus ``STOP_MARGIN``: a waiting vehicle may creep that far) and end
+        (the last exit of the zones whose lines chain from it), padded with ``(inf, -inf)``.
+        A vehicle between the two has entered the junction and is clearing it."""
+        C, _, R = self.valid.shape[:3]
+        spans: list[list[list[tuple[float, float]]]] = []
+        for p in range(C):
+            row = []
+            for a in range(R):
+                gives = self.valid[p, :, a] & self.yields[p, :, a]  # [C, R, K]
+                zones = sorted(zip(self.c_in[p, :, a][gives].tolist(),
+                                   self.exit[p, :, a][gives].tolist()))
+                merged: list[tuple[float, float]] = []
+                for lo, hi in zones:
+                    if merged and lo <= merged[-1][1]:
+                        merged[-1] = (merged[-1][0], max(merged[-1][1], hi))
+                    else:
+                        merged.append((lo, hi))
+                row.append([(lo + STOP_MARGIN, hi) for lo, hi in merged])
+            spans.append(row)
+        M = max([len(r) for row in spans for r in row], default=0) or 1
+        start = torch.full((C, R, M), math.inf)
+        end = torch.full((C, R, M), -math.inf)
+        for p, row in enumerate(spans):
+            for a, r in enumerate(row):
+                for m, (lo, hi) in enumerate(r):
+                    start[p, a, m], end[p, a, m] = lo, hi
+        return start.to(self.c_in.device), end.to(self.c_in.device)
+
+
+def _along(points: Tensor, ds: float, s: Tensor) -> Tensor:
+    """Points ``[P, 2]`` at arc positions ``s`` of one route's table (as the world does)."""
+    sc = s.clamp_min(0.0) / ds
+    i0 = sc.floor().long().clamp(0, points.shape[0] - 2)
+    frac = (sc - i0).clamp(0.0, 1.0)[:, None]
+    return torch.lerp(points[i0], points[i0 + 1], frac)
+
+
+def _footprints(net: Network, length: float) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """Per route: front positions every ``ds`` (from ``length`` on, where a vehicle exists) and
+    the body's centre and heading there (front and rear on the route, heading along the chord:
+    the world's :meth:`~microtraffic.sim.world.World.pose`)."""
+    out = []
+    pts = net.points.detach().cpu().double()
+    for r in range(net.num_routes):
+        total = float(net.length[r])
+        s = torch.arange(0.0, total + 1e-9, net.ds, dtype=torch.float64)
+        s = s[s >= length - 1e-9]
+        if len(s) == 0:
+            s = torch.tensor([total], dtype=torch.float64)
+        front, rear = _along(pts[r], net.ds, s), _along(pts[r], net.ds, s - length)
+        chord = front - rear
+        out.append((s, 0.5 * (front + rear), torch.atan2(chord[:, 1], chord[:, 0])))
+    return out
+
+
+def _contacts(fa: tuple[Tensor, Tensor, Tensor], size_a: tuple[float, float],
+              fb: tuple[Tensor, Tensor, Tensor], size_b: tuple[float, float]) -> Tensor:
+    """``[P_a, P_b]``: the body of size ``size_a`` with its front at each position of route a
+    touches the body of size ``size_b`` at each position of route b (both grown by
+    ``FOOTPRINT_MARGIN``); the exact test runs only where bounding circles meet."""
+    (_, ca, ha), (_, cb, hb) = fa, fb
+    m = FOOTPRINT_MARGIN
+    hla, hwa = size_a[0] / 2 + m, size_a[1] / 2 + m
+    hlb, hwb = size_b[0] / 2 + m, size_b[1] / 2 + m
+    reach = math.hypot(hla, hwa) + math.hypot(hlb, hwb)
+    near = torch.cdist(ca, cb) < reach
+    out = torch.zeros_like(near)
+    i, j = near.nonzero(as_tuple=True)
+    if len(i):
+        hit = rectangles_overlap_paired(ca[i], ha[i], hla, hwa, cb[j], hb[j], hlb, hwb)
+        out[i[hit], j[hit]] = True
+    return out
+
+
+def _runs(flags: Tensor) -> list[tuple[int, int]]:
+    """``(first, last)`` index of every run of True in a bool vector."""
+    idx = flags.nonzero()[:, 0].tolist()
+    runs: list[tuple[int, int]] = []
+    for i in idx:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1] = (runs[-1][0], i)
+        else:
+            runs.append((i, i))
+    return runs
+
+
+def _lane_at(net: Network, route: int, s: float) -> int:
+    """Index (in ``net.lanes``) of the lane of ``route`` at arc position ``s``."""
+    index = {lane.name: k for k, lane in enumerate(net.lanes)}
+    acc = 0.0
+    names = net.route_lanes[route]
+    for name in names:
+        acc += net.lanes[index[name]].length
+        if s < acc:
+            return index[name]
+    return index[names[-1]]
+
+
+def vehicle_conflicts(net: Network, sizes: Sequence[tuple[float, float]]) -> ConflictTables:
+    """The network's conflicts as seen by vehicles of the given ``(length, width)`` sizes.
+
+    The compiled zones come from centrelines and a fixed clearance, which suits cars; a long or
+    wide body sweeps more. Here every zone is grown (never shrunk) to where the body, following
+    its route (:meth:`World.pose <microtraffic.sim.world.World.pose>`), would touch the other
+    vehicle's swept path, less ``STOP_MARGIN`` for the stop line; and routes that share no lane
+    but whose swept paths touch get a conflict of their own (e.g. a truck cutting the inside of
+    a left turn past a right turner), given way by the lower-priority lane. Cached on ``net``.
+    """
+    key = ("vehicle_conflicts", tuple((float(a), float(b)) for a, b in sizes))
+    if key in net.extras:
+        return net.extras[key]
+    R, C, ds = net.num_routes, len(sizes), net.ds
+    valid, point = net.c_valid.cpu(), net.c_point.cpu().double()
+    c_in, c_out = net.c_in.cpu().double(), net.c_out.cpu().double()
+    merge, yields = net.c_merge.cpu(), net.c_yield.cpu()
+    kind = net.c_kind.cpu() if net.c_kind is not None else torch.where(merge, MERGE, CROSS)
+    lane_yield = net.lane_yield
+    prints = [_footprints(net, float(length)) for length, _ in sizes]
+    lanes = [set(r) for r in net.route_lanes]
+    # per (ego size, other size, ego route, other route): (point, in, exit, kind, yields)
+    items: dict[tuple[int, int, int, int], list[tuple[float, float, float, int, bool]]] = {}
+    for p, q in itertools.product(range(C), range(C)):
+        for a, b in itertools.product(range(R), range(R)):
+            if a == b:
+                continue
+            fa, fb = prints[p][a], prints[q][b]
+            contact = None
+            out = items.setdefault((p, q, a, b), [])
+            for k in valid[a, b].nonzero()[:, 0].tolist():
+                sa, sb, kd = float(point[a, b, k]), float(point[b, a, k]), int(kind[a, b, k])
+                lo, hi = {MERGE: (sb - CONFLICT_WINDOW, sb),
+                          DIVERGE: (sb + ds, sb + CONFLICT_WINDOW)}.get(
+                              kd, (sb - CONFLICT_WINDOW, sb + CONFLICT_WINDOW))
+                if contact is None:
+                    contact = _contacts(fa, sizes[p], fb, sizes[q])
+                window = (fb[0] >= lo - 1e-9) & (fb[0] <= hi + 1e-9)
+                touch = contact[:, window].any(1)
+                s_in, s_out = float(c_in[a, b, k]), float(c_out[a, b, k])
+                runs = _runs(touch)
+                if runs:
+                    sa_i = int(torch.searchsorted(fa[0], torch.tensor(sa, dtype=torch.float64)))
+                    first, last = min(runs, key=lambda r: 0 if r[0] <= sa_i <= r[1] + 1
+                                      else min(abs(r[0] - sa_i), abs(r[1] - sa_i)))
+                    if kd != DIVERGE:
+                        before = float(fa[0][first - 1]) if first > 0 else 0.0
+                        s_in = max(0.0, min(s_in, before - STOP_MARGIN))
+                    if kd != MERGE:
+                        after = float(fa[0][last + 1]) if last + 1 < len(fa[0]) else float(
+                            net.length[a])
+                        s_out = max(s_out, after - sizes[p][0])
+                exit_ = sa if kd == MERGE else s_out + sizes[p][0]
+                out.append((sa, s_in, exit_, kd, bool(yields[a, b, k])))
+    # swept paths of routes that share no lane
+    for p, q in itertools.product(range(C), range(C)):
+        for a, b in itertools.combinations(range(R), 2):
+            if lanes[a] & lanes[b]:
+                continue
+            fa, fb = prints[p][a], prints[q][b]
+            contact = _contacts(fa, sizes[p], fb, sizes[q])
+            for ra in _runs(contact.any(1)):
+                for rb in _runs(contact[ra[0]: ra[1] + 1].any(0)):
+                    block = contact[ra[0]: ra[1] + 1, rb[0]: rb[1] + 1]
+                    if not bool(block.any()):
+                        continue
+                    sa0, sa1 = float(fa[0][ra[0]]), float(fa[0][ra[1]])
+                    if any(z[1] <= sa1 and sa0 <= z[2]
+                           for z in items[(p, q, a, b)][: int(valid[a, b].sum())]):
+                        continue  # the compiled conflict covers it (and was grown above)
+                    d = torch.cdist(fa[1][ra[0]: ra[1] + 1], fb[1][rb[0]: rb[1] + 1])
+                    d = torch.where(block, d, torch.inf)
+                    ia, ib = divmod(int(d.argmin()), d.shape[1])
+                    pa, pb = float(fa[0][ra[0] + ia]), float(fb[0][rb[0] + ib])
+                    la, lb = _lane_at(net, a, pa), _lane_at(net, b, pb)
+                    a_yields = bool(lane_yield[la, lb]) if lane_yield is not None else a > b
+                    for (e, o, x, y, rx, sx, px, yx) in (
+                        (p, q, a, b, ra, fa, pa, a_yields), (q, p, b, a, rb, fb, pb, not a_yields)
+                    ):
+                        before = float(sx[0][rx[0] - 1]) if rx[0] > 0 else 0.0
+                        after = (float(sx[0][rx[1] + 1]) if rx[1] + 1 < len(sx[0])
+                                 else float(net.length[x]))
+                        items[(e, o, x, y)].append(
+                            (px, max(0.0, before - STOP_MARGIN), after, CROSS, yx))
+    K = max([len(v) for v in items.values()], default=0) or 1
+    shape = (C, C, R, R, K)
+    t = ConflictTables(
+        valid=torch.zeros(shape, dtype=torch.bool),
+        point=torch.zeros(shape, dtype=torch.float32),
+        c_in=torch.zeros(shape, dtype=torch.float32),
+        exit=torch.zeros(shape, dtype=torch.float32),
+        merge=torch.zeros(shape, dtype=torch.bool),
+        yields=torch.zeros(shape, dtype=torch.bool),
+        diverge=torch.zeros(shape, dtype=torch.bool),
+    )
+    for (p, q, a, b), rows in items.items():
+        for k, (pt, s_in, s_exit, kd, yl) in enumerate(rows):
+            t.valid[p, q, a, b, k] = True
+            t.point[p, q, a, b, k] = pt
+            t.c_in[p, q, a, b, k] = s_in
+            t.exit[p, q, a, b, k] = s_exit
+            t.merge[p, q, a, b, k] = kd == MERGE
+            t.diverge[p, q, a, b, k] = kd == DIVERGE
+            t.yields[p, q, a, b, k] = yl
+    net.extras[key] = t
+    return t
+
+
 def _routes(net: RoadNetwork, max_routes: int) -> list[list[str]]:
     entries = [n for n in net.lanes if not net.predecessors[n]]
     routes: list[list[str]] = []
@@ -275,20 +519,71 @@ def _compile(
     route_filter: Callable[[list[Lane]], bool] | None,
     max_routes: int,
 ) -> Network:
+    """Compile a layout into tables, step by step (each step is one function below)."""
     if not net.lanes:
         raise ValueError("the network has no lanes")
     if not ds > 0:
         raise ValueError(f"ds must be > 0, got {ds!r}")
+    routes, entry_lanes, exit_lanes = _select_routes(net, route_filter, max_routes)
+    tables = _route_tables(net, routes, ds)
+    smap = _position_map(tables, ds, tol=min(2.2, 0.65 * net.lane_width))
+    pairs = _route_pair_conflicts(net, routes, tables.offsets, _lane_conflicts(net, clearance))
+    zones = _conflict_zones(pairs, tables, ds, clearance)
+    c = _pack_zones(zones, len(routes))
+    f32 = torch.float32
+    return Network(
+        ds=float(ds),
+        lane_width=net.lane_width,
+        lanes=list(net.lanes.values()),
+        route_lanes=routes,
+        points=tables.points.to(f32),
+        heading=tables.heading.to(f32),
+        length=tables.lengths.to(f32),
+        entry=torch.tensor([entry_lanes.index(r[0]) for r in routes]),
+        exit=torch.tensor([exit_lanes.index(r[-1]) for r in routes]),
+        entry_lanes=entry_lanes,
+        exit_lanes=exit_lanes,
+        smap=smap.to(f32),
+        c_valid=c["valid"],
+        c_point=c["point"].to(f32),
+        c_in=c["in"].to(f32),
+        c_out=c["out"].to(f32),
+        c_merge=c["merge"],
+        c_yield=c["yield"],
+        lane_capacity_m=sum(lane.length for lane in net.lanes.values()),
+        c_kind=c["kind"],
+        lane_yield=torch.tensor([[a != b and net._yields(a, b) for b in net.lanes]
+                                 for a in net.lanes], dtype=torch.bool),
+    )
+
+
+def _select_routes(net: RoadNetwork, route_filter: Callable[[list[Lane]], bool] | None,
+                   max_routes: int) -> tuple[list[list[str]], list[str], list[str]]:
+    """Step 1: every route from an entry lane to an exit lane (filtered), and the entry and
+    exit lanes in the order they were added."""
     routes = _routes(net, max_routes)
     if route_filter is not None:
         routes = [r for r in routes if route_filter([net.lanes[n] for n in r])]
     routes = [r for r in routes if len(r) >= 1]
     if not routes:
         raise ValueError("the network has no route from an entry lane to an exit lane")
-    entry_lanes = sorted({r[0] for r in routes}, key=list(net.lanes).index)
-    exit_lanes = sorted({r[-1] for r in routes}, key=list(net.lanes).index)
+    order = list(net.lanes).index
+    entry_lanes = sorted({r[0] for r in routes}, key=order)
+    exit_lanes = sorted({r[-1] for r in routes}, key=order)
+    return routes, entry_lanes, exit_lanes
 
-    # --- route polylines, lane offsets, resampled tables (float64 while compiling)
+
+@dataclass
+class _RouteTables:
+    offsets: list[dict[str, float]]  # per route: lane -> arc position of its start
+    points: Tensor  # [R, S, 2] float64, resampled every ds and extended past the end
+    heading: Tensor  # [R, S]
+    lengths: Tensor  # [R]
+    nsamp: Tensor  # [R] samples on the route itself
+
+
+def _route_tables(net: RoadNetwork, routes: list[list[str]], ds: float) -> _RouteTables:
+    """Step 2: route polylines, lane offsets and resampled tables (float64 while compiling)."""
     offsets: list[dict[str, float]] = []
     polys: list[Tensor] = []
     for r in routes:
@@ -318,9 +613,15 @@ def _compile(
     heading = torch.atan2(diff[..., 1], diff[..., 0])
     heading = torch.cat([heading, heading[:, -1:]], 1)
     nsamp = torch.tensor([len(x) for x in samples])
+    return _RouteTables(offsets, points, heading, lengths, nsamp)
 
-    # --- position map between routes: nearest sample within tolerance and aligned heading
-    tol = min(2.2, 0.65 * net.lane_width)
+
+def _position_map(t: _RouteTables, ds: float, tol: float) -> Tensor:
+    """Step 3: for every pair of routes, the arc position on route ``a`` of each sample of
+    route ``b`` (the nearest sample within ``tol`` m, headings within 40 degrees; NaN if none)."""
+    points, heading, nsamp = t.points, t.heading, t.nsamp
+    R, S = points.shape[:2]
+
     smap = torch.full((R, R, S), math.nan, dtype=torch.float64)
     for a in range(R):
         pa = points[a, : nsamp[a]]
@@ -335,8 +636,13 @@ def _compile(
             aligned = torch.cos(heading[b, : nsamp[b]] - ha[k]) > math.cos(math.radians(40))
             ok = (dmin < tol) & aligned
             smap[a, b, : nsamp[b]] = torch.where(ok, k.double() * ds, math.nan)
+    return smap
 
-    # --- lane-level conflicts: merges from the topology, crossings from the geometry
+
+def _lane_conflicts(net: RoadNetwork, clearance: float) -> list[_LaneConflict]:
+    """Step 4: lane-level conflicts: the manual ones, crossings from the geometry, and near
+    misses closer than ``clearance``."""
+
     lane_conf: list[_LaneConflict] = list(net._manual)
     names = list(net.lanes)
     for i, a in enumerate(names):
@@ -363,8 +669,19 @@ def _compile(
                     hits.append((ia * 0.25, ib * 0.25))
             for sa, sb in hits:
                 lane_conf.append(_LaneConflict(a, sa, b, sb, net._yields(a, b)))
+    return lane_conf
 
-    # route pair conflicts: (a, b) -> list of (s_a, s_b, merge, a_yields)
+
+_PairConflicts = dict[tuple[int, int], list[tuple[float, float, int, bool]]]
+
+
+def _route_pair_conflicts(net: RoadNetwork, routes: list[list[str]],
+                          offsets: list[dict[str, float]],
+                          lane_conf: list[_LaneConflict]) -> _PairConflicts:
+    """Step 5: per ordered pair of routes, its conflicts ``(s_a, s_b, kind, a_yields)``: merges
+    from the topology, diverges, and the lane conflicts both routes pass."""
+    R = len(routes)
+
     pair: dict[tuple[int, int], list[tuple[float, float, int, bool]]] = {}
     for a in range(R):
         for b in range(a + 1, R):
@@ -402,9 +719,21 @@ def _compile(
                 pair[(b, a)] = [
                     (sb, sa, m, (not ya) if m != DIVERGE else False) for sa, sb, m, ya in found
                 ]
+    return pair
+
+
+_Zones = dict[tuple[int, int], list[tuple[float, float, float, bool, bool, float, int]]]
+
+
+def _conflict_zones(pair: _PairConflicts, t: _RouteTables, ds: float,
+                    clearance: float) -> _Zones:
+    """Step 6: each conflict's zone on route ``a``, from where the routes come closer than
+    ``clearance`` to where they part; short diverge zones are dropped."""
+    points, nsamp, lengths = t.points, t.nsamp, t.lengths
+
     window = 30.0
     min_diverge_zone = 5.0
-    zones: dict[tuple[int, int], list[tuple[float, float, float, bool, bool, float]]] = {}
+    zones: _Zones = {}
     for (a, b), items in pair.items():
         out = []
         for sa, sb, kind, ya in items:
@@ -437,7 +766,7 @@ def _compile(
             # (the rear of the vehicle ahead stays on the own route); only slow splits, such
             # as turning lanes leaving a junction entry, need a shared-space zone
             span = s_out - s_in if kind == DIVERGE else math.inf
-            out.append((sa, s_in, s_out, kind == MERGE, ya, span))
+            out.append((sa, s_in, s_out, kind == MERGE, ya, span, kind))
         zones[(a, b)] = out
     for (a, b), items in list(zones.items()):
         if a < b:
@@ -445,6 +774,12 @@ def _compile(
             keep = [max(x[5], y[5]) > min_diverge_zone for x, y in zip(items, mirror)]
             zones[(a, b)] = [x for x, k in zip(items, keep) if k]
             zones[(b, a)] = [y for y, k in zip(mirror, keep) if k]
+    return zones
+
+
+def _pack_zones(zones: _Zones, R: int) -> dict[str, Tensor]:
+    """Step 7: the zones as ``[R, R, K]`` tables (valid, point, in, out, merge, yield)."""
+
     K = max([len(v) for v in zones.values()], default=0) or 1
     shape = (R, R, K)
     c_valid = torch.zeros(shape, dtype=torch.bool)
@@ -453,34 +788,15 @@ def _compile(
     c_out = torch.zeros(shape, dtype=torch.float64)
     c_merge = torch.zeros(shape, dtype=torch.bool)
     c_yield = torch.zeros(shape, dtype=torch.bool)
+    c_kind = torch.full(shape, CROSS, dtype=torch.int8)
     for (a, b), items in zones.items():
-        for k, (sa, s_in, s_out, merge, ya, _) in enumerate(items):
+        for k, (sa, s_in, s_out, merge, ya, _, kind) in enumerate(items):
+            c_kind[a, b, k] = kind
             c_valid[a, b, k] = True
             c_point[a, b, k] = sa
             c_in[a, b, k] = s_in
             c_out[a, b, k] = s_out
             c_merge[a, b, k] = merge
             c_yield[a, b, k] = ya
-    capacity = sum(lane.length for lane in net.lanes.values())
-    f32 = torch.float32
-    return Network(
-        ds=float(ds),
-        lane_width=net.lane_width,
-        lanes=list(net.lanes.values()),
-        route_lanes=routes,
-        points=points.to(f32),
-        heading=heading.to(f32),
-        length=lengths.to(f32),
-        entry=torch.tensor([entry_lanes.index(r[0]) for r in routes]),
-        exit=torch.tensor([exit_lanes.index(r[-1]) for r in routes]),
-        entry_lanes=entry_lanes,
-        exit_lanes=exit_lanes,
-        smap=smap.to(f32),
-        c_valid=c_valid,
-        c_point=c_point.to(f32),
-        c_in=c_in.to(f32),
-        c_out=c_out.to(f32),
-        c_merge=c_merge,
-        c_yield=c_yield,
-        lane_capacity_m=capacity,
-    )
+    return {"valid": c_valid, "point": c_point, "in": c_in, "out": c_out, "merge": c_merge,
+            "yield": c_yield, "kind": c_kind}

@@ -23,23 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from microtraffic.sim.geometry import stamp
 from microtraffic.sim.world import World
 
-
-def _stamp(raster: Tensor, pts: Tensor, radius: float, origin: Tensor, res: float) -> None:
-    """Mark every cell of ``raster [H, W]`` within ``radius`` of any of ``pts [P, 2]``."""
-    H, W = raster.shape
-    r = math.ceil(radius / res)
-    off = torch.arange(-r, r + 1)
-    oy, ox = torch.meshgrid(off, off, indexing="ij")
-    keep = (ox**2 + oy**2) * res * res <= radius * radius + 1e-9
-    ox, oy = ox[keep], oy[keep]
-    cx = ((pts[:, 0] - origin[0]) / res).round().long()
-    cy = ((pts[:, 1] - origin[1]) / res).round().long()
-    xs = (cx[:, None] + ox[None]).reshape(-1)
-    ys = (cy[:, None] + oy[None]).reshape(-1)
-    ok = (xs >= 0) & (xs < W) & (ys >= 0) & (ys < H)
-    raster[ys[ok], xs[ok]] = 1
+STOP_LINE_HALF_WIDTH = 0.4  # m: give-way lines in the raster's layer 2
 
 
 def _dense(points: Tensor, step: float) -> Tensor:
@@ -104,13 +91,13 @@ class Rasterizer:
         half = net.lane_width / 2
         nav = torch.zeros(Hg, Wg, dtype=torch.uint8)
         for lane in lanes:
-            _stamp(nav, _dense(lane, wres), half, lo, wres)
+            stamp(nav, _dense(lane, wres), half, lo, wres)
         path = torch.zeros(R, Hg, Wg, dtype=torch.uint8)
         stop = torch.zeros(R, Hg, Wg, dtype=torch.uint8)
         lengths = net.length.cpu()
         for r in range(R):
             n = int(lengths[r] / net.ds) + 1
-            _stamp(path[r], _dense(cpu_pts[r, :n], wres), half, lo, wres)
+            stamp(path[r], _dense(cpu_pts[r, :n], wres), half, lo, wres)
         for r, s_line in net.yield_lines():
             k = min(int(round(s_line / net.ds)), cpu_pts.shape[1] - 2)
             p = cpu_pts[r, k]
@@ -118,7 +105,7 @@ class Rasterizer:
             d = d / torch.linalg.norm(d).clamp_min(1e-6)
             normal = torch.stack([-d[1], d[0]])
             t = torch.linspace(-half, half, 16)[:, None]
-            _stamp(stop[r], p + t * normal, 0.4, lo, wres)
+            stamp(stop[r], p + t * normal, STOP_LINE_HALF_WIDTH, lo, wres)
         world_layers = torch.stack(
             [nav.expand(R, Hg, Wg), path, stop], 1
         ).float()  # [R, 3, Hg, Wg]

@@ -1,4 +1,4 @@
-"""Batched world state and step: motion along routes, crashes, arrivals, spawning, reward terms.
+"""Batched world state and step: motion along routes, crashes, arrivals, spawning, events.
 
 State tensors are ``[E, N]`` (environments x vehicle slots, all typologies side by side). A
 slot is ``active`` while it holds a vehicle. A vehicle that ends (arrived, crashed or timed out)
@@ -6,12 +6,13 @@ in step ``t`` stays in its slot for that step's output and is removed at the sta
 ``t + 1``; the slot can take a new vehicle from step ``t + 2`` on, so an old vehicle's last
 transition and a new vehicle's first observation never share a step.
 
-Reward terms are signed so that the neutral reward is a weighted sum with non-negative
-weights: ``goal`` (+1 on arrival), ``crash`` (-1), ``danger`` (-1 when crossing a stop line while
-a priority vehicle is less than ``danger_time`` s away), ``yield_violation`` (-1 per step while
-inside a zone where the vehicle should give way and a priority vehicle would need to brake
-harder than ``violation_brake`` m/s^2 to stop before it), ``indecision`` (-1 per step standing
-still with the way clear) and ``speed`` (``-|v - v_target| / v_target``, clipped to [-1, 0]).
+The world knows physics, geometry and events, not rewards: each step reports, per vehicle,
+whether it arrived, crashed or timed out, and three events of its driving: ``danger`` (it
+crossed a give-way line while a priority vehicle was less than ``danger_time`` s from the
+conflict), ``yield_violation`` (inside a zone where it should give way, a priority vehicle
+would need to brake harder than ``violation_brake`` m/s^2 to stop before it) and ``standing``
+(still, although nothing is in its way). The envs turn them into reward terms
+(:mod:`microtraffic.envs.reward`).
 """
 
 from __future__ import annotations
@@ -25,25 +26,21 @@ from torch import Tensor
 
 from microtraffic.sim.geometry import rectangles_overlap
 from microtraffic.sim.interaction import Interaction, interact
-from microtraffic.sim.network import Network
+from microtraffic.sim.network import Network, vehicle_conflicts
 from microtraffic.sim.vehicle import VehicleParams
 
-REWARD_TERMS: tuple[str, ...] = (
-    "goal",
-    "crash",
-    "danger",
-    "yield_violation",
-    "indecision",
-    "speed",
-)
-NEUTRAL_WEIGHTS: dict[str, float] = {
-    "goal": 1.0,
-    "crash": 1.0,
-    "danger": 0.2,
-    "yield_violation": 0.05,
-    "indecision": 0.01,
-    "speed": 0.01,
-}
+# Named constants of the world's rules (units in the names' comments)
+SPAWN_GAP = 2.0  # m kept free behind a spawning vehicle, besides its length and stopping room
+SPAWN_HEADWAY = 1.5  # s of spawn speed kept free in front of a spawning vehicle
+SPAWN_BRAKE = 2.0  # m/s^2 of braking assumed for a spawning vehicle's stopping room
+SPAWN_OFFSET = 0.05  # m past the route's start (the rear bumper) where a vehicle appears
+MIN_STOP_DISTANCE = 0.5  # m: floor of a priority vehicle's distance in the braking test
+STANDING_SPEED = 0.5  # m/s: below it a vehicle is standing
+STANDING_LOOKAHEAD = 10.0  # m: how far before a stop line standing still counts as waiting
+STANDING_CLEAR_TIME = 4.0  # s: a priority vehicle further away than this leaves the way clear
+STANDING_CLEAR_GAP = 10.0  # m: a leader further ahead than this leaves the way clear
+SECONDS_PER_HOUR = 3600.0
+WAITING_PER_ENTRY = 8  # arrivals per entry that may wait off the map for admission
 
 
 @dataclass
@@ -55,51 +52,115 @@ class StepOutput:
     arrived: Tensor
     crashed: Tensor
     timed_out: Tensor
-    terms: dict[str, Tensor]
+    danger: Tensor  # crossed a give-way line with a priority vehicle < danger_time s away
+    yield_violation: Tensor  # forced a priority vehicle to brake harder than violation_brake
+    standing: Tensor  # still although nothing is in the way
     travel_time: Tensor  # s, NaN unless the vehicle ended in this step
     entry_gap: Tensor  # s, NaN unless the vehicle crossed a give-way line in this step
 
 
+@dataclass(frozen=True)
+class WorldConfig:
+    """The rules of a world besides its layout and its vehicles; checked when built.
+
+    ``dt`` (s) is the physics step and the decision interval. ``demand`` is the arrival rate
+    at every entry in vehicles/hour (Poisson), or one rate per entry in the layout's entry
+    order (``inf``: always one waiting); when it is None, ``density`` gives it in vehicles/s
+    (the older option; ``density=0.3`` is 1080 veh/h). ``max_vehicle_steps`` is a vehicle's
+    time limit (steps); ``spawn_speed`` (m/s) its entry speed; ``danger_time`` (s) and
+    ``violation_brake`` (m/s^2) set when the ``danger`` and ``yield_violation`` events fire.
+    """
+
+    dt: float = 0.2
+    density: float = 0.3
+    demand: float | tuple[float, ...] | None = None
+    max_vehicle_steps: int = 300
+    spawn_speed: float = 5.0
+    danger_time: float = 2.0
+    violation_brake: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not self.dt > 0:
+            raise ValueError(f"dt must be > 0 (seconds), got {self.dt!r}")
+        if not self.density >= 0:
+            raise ValueError(
+                f"density must be >= 0 (vehicles per second per entry), got {self.density!r}")
+        if self.demand is not None:
+            rates = (self.demand,) if isinstance(self.demand, (int, float)) else self.demand
+            try:
+                rates = tuple(float(x) for x in rates)
+            except (TypeError, ValueError):
+                raise ValueError(f"demand must be a number or a sequence of numbers (vehicles "
+                                 f"per hour per entry), got {self.demand!r}") from None
+            if not rates or not all(x >= 0 for x in rates):
+                raise ValueError(
+                    f"demand must be >= 0 (vehicles per hour per entry), got {self.demand!r}")
+            if not isinstance(self.demand, (int, float)):
+                object.__setattr__(self, "demand", rates)  # lists from recipes: hashable
+
+    def arrival_rates(self, n_entries: int) -> tuple[float, ...]:
+        """Arrival rate of each of ``n_entries`` entries, in vehicles/s."""
+        if self.demand is None:
+            return (float(self.density),) * n_entries
+        if isinstance(self.demand, (int, float)):
+            return (float(self.demand) / SECONDS_PER_HOUR,) * n_entries
+        if len(self.demand) != n_entries:
+            raise ValueError(f"demand lists {len(self.demand)} rates, but the layout has "
+                             f"{n_entries} entries")
+        return tuple(float(x) / SECONDS_PER_HOUR for x in self.demand)
+        if not self.danger_time > 0:
+            raise ValueError(f"danger_time must be > 0 (seconds), got {self.danger_time!r}")
+        if not self.violation_brake > 0:
+            raise ValueError(
+                f"violation_brake must be > 0 (m/s^2), got {self.violation_brake!r}")
+        if not self.spawn_speed >= 0:
+            raise ValueError(f"spawn_speed must be >= 0 (m/s), got {self.spawn_speed!r}")
+        if isinstance(self.max_vehicle_steps, bool) or int(self.max_vehicle_steps) < 1:
+            raise ValueError(
+                f"max_vehicle_steps must be >= 1, got {self.max_vehicle_steps!r}")
+
+
 class World:
-    """Vehicles of ``num_envs`` independent copies of one layout (see the module docstring)."""
+    """Vehicles of ``num_envs`` independent copies of one layout (see the module docstring).
+
+    Its rules are ``config``, or a :class:`WorldConfig` built from ``options``.
+    """
 
     def __init__(
         self,
         net: Network,
         slots: Sequence[VehicleParams],
         num_envs: int = 1,
+        config: WorldConfig | None = None,
         *,
-        dt: float = 0.2,
-        density: float = 0.3,
-        max_vehicle_steps: int = 300,
-        spawn_speed: float = 5.0,
-        danger_time: float = 2.0,
-        violation_brake: float = 3.0,
         device: torch.device | str = "cpu",
         generator: torch.Generator | None = None,
+        **options: float,
     ) -> None:
-        if not dt > 0:
-            raise ValueError(f"dt must be > 0 (seconds), got {dt!r}")
-        if not density >= 0:
-            raise ValueError(
-                f"density must be >= 0 (vehicles per second per entry), got {density!r}"
-            )
-        if not danger_time > 0:
-            raise ValueError(f"danger_time must be > 0 (seconds), got {danger_time!r}")
-        if not violation_brake > 0:
-            raise ValueError(f"violation_brake must be > 0 (m/s^2), got {violation_brake!r}")
-        if int(max_vehicle_steps) < 1:
-            raise ValueError(f"max_vehicle_steps must be >= 1, got {max_vehicle_steps!r}")
+        if config is None:
+            config = WorldConfig(**options)  # type: ignore[arg-type]
+        elif options:
+            raise TypeError(f"pass config or options, not both (got {sorted(options)})")
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs!r}")
         if len(slots) < 1:
             raise ValueError("the world needs at least one vehicle slot")
         self.device = torch.device(device)
+        # conflict zones for the sizes of vehicles in this world (cached on the layout)
+        sizes = sorted({(float(p.length), float(p.width)) for p in slots})
+        size_of = torch.tensor([sizes.index((float(p.length), float(p.width))) for p in slots])
+        tables = vehicle_conflicts(net, sizes).to(self.device)
+        self._conflicts, self._junctions = tables.pack(), tables.junctions()
+        C, R = len(sizes), net.num_routes
+        self._size_of = size_of.to(self.device)
+        self._pair_offset = ((size_of[:, None] * C + size_of[None, :]) * (R * R)).to(self.device)
         self.net = net.to(self.device)
         self.E, self.N = int(num_envs), len(slots)
-        self.dt, self.density = float(dt), float(density)
-        self.max_vehicle_steps = int(max_vehicle_steps)
-        self.danger_time, self.violation_brake = float(danger_time), float(violation_brake)
+        self.config = config
+        self.dt = float(config.dt)
+        self.max_vehicle_steps = int(config.max_vehicle_steps)
+        self.danger_time = float(config.danger_time)
+        self.violation_brake = float(config.violation_brake)
         self.generator = generator
         f = dict(device=self.device, dtype=torch.float32)
         self.length = torch.tensor([p.length for p in slots], **f)
@@ -108,13 +169,14 @@ class World:
         self.max_accel = torch.tensor([p.max_accel for p in slots], **f)
         self.max_brake = torch.tensor([p.max_brake for p in slots], **f)
         self.cruise = torch.tensor([p.cruise_speed for p in slots], **f)
-        self.spawn_speed = torch.minimum(self.max_speed, torch.tensor(float(spawn_speed), **f))
+        self.spawn_speed = torch.minimum(self.max_speed,
+                                         torch.tensor(float(config.spawn_speed), **f))
         # spawn clearance: own length + room to stop from the spawn speed + 2 m
         self.spawn_clear = float(
-            self.length.max() + 2.0 + self.spawn_speed.max() * 1.5
-             + self.spawn_speed.max() ** 2 / (2 * 2.0)
+            self.length.max() + SPAWN_GAP + self.spawn_speed.max() * SPAWN_HEADWAY
+            + self.spawn_speed.max() ** 2 / (2 * SPAWN_BRAKE)
         )
-        min_slot = float(self.length.min()) + 2.0
+        min_slot = float(self.length.min()) + SPAWN_GAP
         capacity = int(net.lane_capacity_m // min_slot)
         if self.N > capacity:
             raise ValueError(
@@ -137,6 +199,9 @@ class World:
             for name in net.entry_lanes
         )
         self._short_entries = entry_len < self.spawn_clear + 1.0
+        rates = torch.tensor(config.arrival_rates(n_entries), dtype=torch.float64)
+        self.arrival_rate = rates.float().to(self.device)  # vehicles/s per entry
+        self._p_arrival = (-torch.expm1(-rates * self.dt)).float().to(self.device)
         E, N = self.E, self.N
         z = dict(device=self.device)
         self.active = torch.zeros(E, N, dtype=torch.bool, **z)
@@ -148,6 +213,12 @@ class World:
         self.age = torch.zeros(E, N, dtype=torch.long, **z)
         self.steps = torch.zeros(E, dtype=torch.long, **z)
         self.target_speed = self.cruise.expand(E, N).clone()
+        # arrivals waiting off the map: per entry a ring of arrival steps, its head and length
+        self.queue = torch.zeros(E, n_entries, WAITING_PER_ENTRY, dtype=torch.float64, **z)
+        self.queue_head = torch.zeros(E, n_entries, dtype=torch.long, **z)
+        self.waiting = torch.zeros(E, n_entries, dtype=torch.long, **z)
+        self.arrivals = torch.zeros(E, n_entries, dtype=torch.long, **z)  # counted per entry
+        self.lost = torch.zeros(E, n_entries, dtype=torch.long, **z)  # no room to wait
         self.interaction: Interaction = self._interact()
 
     # ------------------------------------------------------------------ helpers
@@ -159,20 +230,36 @@ class World:
         return self.active & ~self.ending
 
     def _interact(self) -> Interaction:
-        return interact(self.net, self.route, self.s, self.v, self.length, self.alive())
+        return interact(self.net, self.route, self.s, self.v, self.length, self.alive(),
+                        arrival_speed=self.target_speed, conflicts=self._conflicts,
+                        pair_offset=self._pair_offset, junctions=self._junctions,
+                        size_of=self._size_of)
 
-    def pose(self, s: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Centre ``[E, N, 2]`` and heading ``[E, N]`` of every slot from the route geometry."""
-        s = self.s if s is None else s
+    def _route_point(self, s: Tensor) -> Tensor:
+        """Point ``[E, N, 2]`` at arc position ``s`` of every slot's route (linear between the
+        samples; the tables run on straight past a route's end)."""
         net = self.net
-        sc = (s - self.length / 2).clamp_min(0.0) / net.ds
+        sc = s.clamp_min(0.0) * (1.0 / net.ds)
         i0 = sc.floor().long().clamp(0, net.num_samples - 2)
         frac = (sc - i0).clamp(0.0, 1.0)[..., None]
         base = self.route * net.num_samples + i0
         pts = net.points.reshape(-1, 2)
-        xy = pts[base] * (1 - frac) + pts[base + 1] * frac
-        heading = net.heading.reshape(-1)[base]
-        return xy, heading
+        return torch.lerp(pts[base], pts[base + 1], frac)
+
+    def pose(self, s: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Centre ``[E, N, 2]`` and heading ``[E, N]`` of every slot's body.
+
+        The body follows its path: front bumper at ``s`` and rear bumper at ``s - length`` on
+        the route, heading along the chord between them, centre at the chord's midpoint. On a
+        curve a long vehicle thus cuts the inside as a real one does, instead of swinging its
+        ends ``L^2 / (8 r)`` out over the neighbouring lane as a body tangent at its centre.
+        """
+        s = self.s if s is None else s
+        front = self._route_point(s)
+        rear = self._route_point(s - self.length)
+        chord = front - rear
+        heading = torch.atan2(chord[..., 1], chord[..., 0])
+        return 0.5 * (front + rear), heading
 
     def remaining(self) -> Tensor:
         """Distance from the front bumper to the end of the route (m)."""
@@ -193,17 +280,18 @@ class World:
         self.age = self.age.masked_fill(m, 0)
         self.steps = self.steps.masked_fill(envs, 0)
         self.target_speed = torch.where(m, self.cruise.expand_as(m), self.target_speed)
-        spawned = self._spawn(envs, rate=math.inf, eligible=~self.active & m)
+        self.waiting = self.waiting.masked_fill(envs[:, None], 0)
+        self.arrivals = self.arrivals.masked_fill(envs[:, None], 0)
+        self.lost = self.lost.masked_fill(envs[:, None], 0)
+        request = envs[:, None] & ~self._entry_blocked()
+        spawned = self._place(request, eligible=~self.active & m)
         self.interaction = self._interact()
         return spawned
 
-    def _spawn(self, envs: Tensor, rate: float, eligible: Tensor) -> Tensor:
-        """At most one new vehicle per entry per environment, at random times (Poisson with
-        ``rate`` vehicles/s per entry), where the first metres of the entry are clear."""
-        E, N, ne = self.E, self.N, self.n_entries
-        p = 1.0 - math.exp(-rate * self.dt) if math.isfinite(rate) else 1.0
-        request = (self._rand(E, ne) < p) & envs[:, None]
-        # entry clear: no alive vehicle's rear within spawn_clear of the start of the entry
+    def _entry_blocked(self) -> Tensor:
+        """``[E, n_entries]``: an alive vehicle's rear is within ``spawn_clear`` of the entry's
+        start, so nobody can appear there."""
+        E, ne = self.E, self.n_entries
         alive = self.active & ~self.ending
         if self._short_entries:
             # other routes may join within spawn_clear: look through the route map
@@ -215,13 +303,47 @@ class World:
                 flat = (rep[None, :, None] * net.num_routes + self.route[:, None, :]) * S
                 on = torch.take(net.smap, flat + idx[:, None, :])  # [E, ne, N]
                 blocked |= ((on < self.spawn_clear) & alive[:, None, :]).any(-1)
-        else:
-            # an entry lane has no predecessor: only vehicles that started there are on it
-            near = alive & (self.s - self.length < self.spawn_clear)
-            entry = self.net.entry[self.route]  # [E, N]
-            hit = near[:, :, None] & (entry[:, :, None] == self._entry_ids)  # [E, N, ne]
-            blocked = hit.any(1)
-        request &= ~blocked
+            return blocked
+        # an entry lane has no predecessor: only vehicles that started there are on it
+        near = alive & (self.s - self.length < self.spawn_clear)
+        entry = self.net.entry[self.route]  # [E, N]
+        return (near[:, :, None] & (entry[:, :, None] == self._entry_ids)).any(1)
+
+    def _arrive_and_admit(self, eligible: Tensor) -> Tensor:
+        """New arrivals (Poisson per entry) join their entry's waiting line off the map; the
+        earliest waiting arrivals of the world claim its free slots, and a claim turns into a
+        vehicle as soon as its entry is clear (at most one per entry and step). A claim holds
+        while its entry is blocked: when slots are scarce, an entry whose queue reaches back to
+        its start keeps its turn instead of handing every freed slot to the others (which
+        starved minor roads); with slots to spare, entries do not wait for each other."""
+        E, ne, W = self.E, self.n_entries, WAITING_PER_ENTRY
+        k = torch.arange(ne, device=self.device)
+        new = self._rand(E, ne) < self._p_arrival
+        fits = new & (self.waiting < W)
+        tail = (self.queue_head + self.waiting) % W  # [E, ne]
+        now = self.steps.double()[:, None].expand(E, ne)
+        self.queue = self.queue.scatter(2, tail[..., None],
+                                        torch.where(fits, now, self.queue.gather(
+                                            2, tail[..., None])[..., 0])[..., None])
+        self.waiting = self.waiting + fits.long()
+        self.arrivals = self.arrivals + new.long()
+        self.lost = self.lost + (new & ~fits).long()
+        # the earliest heads (ties: a random order) claim the free slots
+        head_time = self.queue.gather(2, self.queue_head[..., None])[..., 0]
+        head_time = torch.where(self.waiting > 0, head_time, torch.inf)
+        key = head_time + 0.5 * self._rand(E, ne)
+        rank = key.argsort(1).argsort(1)
+        claim = (rank < eligible.sum(1, keepdim=True)) & (self.waiting > 0)
+        admit = claim & ~self._entry_blocked()
+        self.queue_head = torch.where(admit, (self.queue_head + 1) % W, self.queue_head)
+        self.waiting = self.waiting - admit.long()
+        del k
+        return self._place(admit, eligible)
+
+    def _place(self, request: Tensor, eligible: Tensor) -> Tensor:
+        """One new vehicle at each requested entry ``[E, n_entries]`` (clear entries only), in
+        a random eligible slot, on a uniformly random route from that entry."""
+        E, N, ne = self.E, self.N, self.n_entries
         # give the r-th request of an env the r-th eligible slot in a random order
         score = self._rand(E, N) + (~eligible).float() * 2.0
         order = score.argsort(dim=1)
@@ -240,7 +362,7 @@ class World:
         route_new.scatter_(1, slot, routes.expand(E, ne))
         self.route = torch.where(spawned, route_new[:, :N], self.route)
         self.active = self.active | spawned
-        self.s = torch.where(spawned, self.length.expand(E, N) + 0.05, self.s)
+        self.s = torch.where(spawned, self.length.expand(E, N) + SPAWN_OFFSET, self.s)
         self.v = torch.where(spawned, self.spawn_speed.expand(E, N), self.v)
         self.accel = self.accel.masked_fill(spawned, 0.0)
         self.age = self.age.masked_fill(spawned, 0)
@@ -250,7 +372,7 @@ class World:
     # ------------------------------------------------------------------ step
     def step(self, accel: Tensor) -> StepOutput:
         """Advance every environment by ``dt`` with the requested accelerations ``[E, N]``."""
-        E, dt = self.E, self.dt
+        dt = self.dt
         freed = self.ending
         self.active = self.active & ~freed
         self.ending = torch.zeros_like(freed)
@@ -272,18 +394,19 @@ class World:
 
         travel = torch.where(self.ending, self.age.float() * dt, torch.full_like(self.s, math.nan))
         eligible = ~self.active & ~freed
-        all_envs = torch.ones(E, dtype=torch.bool, device=self.device)
-        spawned = self._spawn(all_envs, self.density, eligible)
+        spawned = self._arrive_and_admit(eligible)
         # one relation pass per step; new vehicles are already there (they never moved)
         inter = self.interaction = self._interact()
-        terms, entry_gap = self._terms(inter, acted, s_prev, arrived, crashed)
+        danger, violation, standing, entry_gap = self._events(inter, acted, s_prev)
         return StepOutput(
             acted=acted,
             is_init=spawned,
             arrived=arrived,
             crashed=crashed,
             timed_out=timed_out,
-            terms=terms,
+            danger=danger,
+            yield_violation=violation,
+            standing=standing,
             travel_time=travel,
             entry_gap=entry_gap,
         )
@@ -309,11 +432,11 @@ class World:
         crashed[e[hit], i[hit]] = True
         return crashed
 
-    def _terms(
-        self, it: Interaction, acted: Tensor, s_prev: Tensor, arrived: Tensor, crashed: Tensor
-    ) -> tuple[dict[str, Tensor], Tensor]:
+    def _events(self, it: Interaction, acted: Tensor, s_prev: Tensor
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``danger``, ``yield_violation`` and ``standing`` per vehicle, and the accepted gap
+        (s) of the vehicles that crossed a give-way line in this step (NaN for the others)."""
         s = self.s
-        zero = torch.zeros_like(s)
         # crossing a give-way stop line in this step
         c_in = it.d_stop + s[:, :, None, None]  # stop line position on the own route
         crossed = it.yields & (s_prev[:, :, None, None] <= c_in) & (s[:, :, None, None] > c_in)
@@ -325,22 +448,13 @@ class World:
         danger = (gap < self.danger_time) & acted
         # forcing a priority vehicle to brake hard
         vj = self.v[:, None, :, None]
-        need = vj * vj / (2 * it.other_d_stop.clamp_min(0.5))
+        need = vj * vj / (2 * it.other_d_stop.clamp_min(MIN_STOP_DISTANCE))
         violating = it.yields & it.ego_occ & it.other_before & (need > self.violation_brake)
         violation = violating.any(-1).any(-1) & acted
         # standing still although nothing is in the way
-        near_stop = it.ego_before & (it.d_stop < 10.0)
-        blocked = near_stop & (it.other_occ | (it.yields & it.other_coming & (it.other_time < 4.0)))
-        clear = ~blocked.any(-1).any(-1) & (it.leader_gap > 10.0)
-        indecision = acted & (self.v < 0.5) & clear
-        target = self.target_speed.clamp_min(0.1)
-        speed = -((self.v - target).abs() / target).clamp_max(1.0)
-        terms = {
-            "goal": arrived.float(),
-            "crash": -crashed.float(),
-            "danger": -danger.float(),
-            "yield_violation": -violation.float(),
-            "indecision": -indecision.float(),
-            "speed": torch.where(acted, speed, zero),
-        }
-        return terms, entry_gap
+        near_stop = it.ego_before & (it.d_stop < STANDING_LOOKAHEAD)
+        blocked = near_stop & (it.other_occ | (it.yields & it.other_coming
+                                               & (it.other_time < STANDING_CLEAR_TIME)))
+        clear = ~blocked.any(-1).any(-1) & (it.leader_gap > STANDING_CLEAR_GAP)
+        standing = acted & (self.v < STANDING_SPEED) & clear
+        return danger, violation, standing, entry_gap

@@ -7,6 +7,7 @@ from typing import Any
 from torchrl.envs import Transform
 
 from microtraffic import plugins
+from microtraffic.transforms.returns import VehicleReturns
 
 
 def make(name: str, **kwargs: Any) -> Transform:
@@ -23,4 +24,4 @@ def available() -> list[str]:
     return plugins.names(plugins.TRANSFORMS)
 
 
-__all__ = ["make", "available"]
+__all__ = ["make", "available", "VehicleReturns"]

@@ -2,35 +2,36 @@
 
 Each vehicle draws its style when it spawns and keeps it for its whole life. The style is
 appended to that agent's numeric observation, so a parameter-shared policy can tell a hurried
-driver from a careful one, and it sets the weights with which the env's named reward terms
-are combined, so each driver is rewarded for its own personality:
+driver from a careful one, and it sets the per-vehicle weights and target speed with which the
+env combines its named reward terms (:mod:`microtraffic.envs.reward`), so each driver is
+rewarded for its own personality:
 
     reward = w_goal * goal + w_crash * crash
              + (1 - aggressiveness) * (w_danger * danger + w_yield * yield_violation)
-             + w_indecision * indecision
-             + w_speed * speed_vs_target
+             + w_indecision * indecision + w_speed * speed
 
-    speed_vs_target = -min(|v - target_speed| / target_speed, 1)   (0 for an empty slot)
+where the env's ``speed`` term, ``-min(|v - v_target| / v_target, 1)``, is measured against the
+vehicle's own ``target_speed``. The transform writes ``(group, "reward_weights", term)`` and
+``(group, "target_speed")`` ``[E, n, 1]`` into every output; TorchRL carries them to the next
+step's input, where the env reads them: the reward is still built once, by the env.
 
 ``aggressiveness`` is drawn in [0, 1] and ``target_speed`` in [4.5, 8.5] m/s by default
 (uniformly; ranges configurable); ``fixed`` pins values for evaluation sweeps. The observation
 gains ``aggressiveness`` and ``target_speed / speed_scale``; ``(group, "style", key)`` holds the
-raw values ``[E, n, 1]`` for metrics. The env's own ``speed`` term (judged against its default
-cruise speed) is replaced by ``speed_vs_target``.
+raw values ``[E, n, 1]`` for metrics.
 
 New style dimensions arrive as new transforms, not env edits (subclasses of
 :class:`~microtraffic.transforms.per_vehicle.PerVehicleTransform`): this one only reads
-``(group, "reward_terms")``, ``(group, "info", "speed")``, ``(group, "is_init")`` and
-``(group, "mask")``.
+``(group, "is_init")`` and ``(group, "mask")``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Composite, Unbounded
 
 from microtraffic import plugins
@@ -43,11 +44,11 @@ DEFAULT_RANGES: dict[str, tuple[float, float]] = {
     "aggressiveness": (0.0, 1.0),
     "target_speed": (4.5, 8.5),
 }
-# Chosen on the roundabout (docs/pretrained.md), 8-minute runs of the main job's recipe: danger
-# 1.0 (with its 4 s danger time) kept crashes as rare as 0.2 did (under 1 %) and made drivers
-# accept longer gaps; danger 3.0 widened the gaps further (6.6 s calm, 6.1 s aggressive) but
-# tripled crashes (2-3 %). Earlier, a stronger speed weight (0.05) or yield weight (0.3) made
-# drivers crash more often.
+# Chosen on the roundabout with the main job's recipe (its env uses danger_time=4.0;
+# docs/pretrained.md), 8-minute runs: danger 1.0 kept crashes as rare as 0.2 did (under 1 %) and
+# made drivers accept longer gaps; danger 3.0 widened the gaps further (6.6 s calm, 6.1 s
+# aggressive) but tripled crashes (2-3 %). Earlier, a stronger speed weight (0.05) or yield
+# weight (0.3) made drivers crash more often.
 DEFAULT_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
@@ -56,6 +57,8 @@ DEFAULT_WEIGHTS: dict[str, float] = {
     "indecision": 0.01,
     "speed": 0.02,
 }
+# the terms whose weight falls as aggressiveness rises
+CAUTION_TERMS = ("danger", "yield_violation")
 
 
 def _check_key(key: str, what: str) -> None:
@@ -67,16 +70,18 @@ class DrivingStyle(PerVehicleTransform):
     """Sample a style per vehicle at spawn, show it to the policy, price it in the reward.
 
     Args:
-        groups: agent groups to condition (default: every group with ``reward_terms``).
+        groups: agent groups to condition (default: every group the env rewards with named
+            ``reward_terms``).
         ranges: ``{style key: (low, high)}`` to draw from uniformly; ``low < high``.
         fixed: ``{style key: value}`` to pin (evaluation); overrides ``ranges``.
-        weights: reward-term weights (see the module docstring); unknown names are errors.
+        weights: the style's reward-term weights (see the module docstring), overriding
+            :data:`DEFAULT_WEIGHTS`; unknown names are errors.
         speed_scale: divides ``target_speed`` in the observation.
         seed: seed of the style generator; ``None`` draws one from torch's global RNG at the
             first reset (so each seeded A3C worker gets its own reproducible stream).
     """
 
-    group_entries = ("is_init", "mask", "reward_terms", ("info", "speed"))
+    group_entries = ("is_init", "mask", "reward_terms")
 
     def __init__(
         self,
@@ -135,28 +140,25 @@ class DrivingStyle(PerVehicleTransform):
         self.append_observation(td, group, shown)
         for i, key in enumerate(STYLE_KEYS):
             td.set((group, "style", key), values[..., i : i + 1].clone())
-
-    def reward(self, td: TensorDictBase, next_td: TensorDictBase, group: str,
-               values: torch.Tensor) -> torch.Tensor:
-        """The documented style-weighted reward of ``group`` for a step's output ``next_td``."""
-        terms = next_td.get((group, "reward_terms"))
         aggr, target = values[..., 0:1], values[..., 1:2]
-        speed = next_td.get((group, "info", "speed"))
-        acted = td.get((group, "mask"))[..., None]  # the vehicles that drove in this step
-        speed_vs_target = -((speed - target).abs() / target).clamp(max=1.0)
-        speed_vs_target = torch.where(acted, speed_vs_target, torch.zeros_like(speed))
-        w = self.weights
-        return (w["goal"] * terms["goal"] + w["crash"] * terms["crash"]
-                + (1.0 - aggr) * (w["danger"] * terms["danger"]
-                                  + w["yield_violation"] * terms["yield_violation"])
-                + w["indecision"] * terms["indecision"] + w["speed"] * speed_vs_target)
+        weights = {term: (1.0 - aggr) * w if term in CAUTION_TERMS else torch.full_like(aggr, w)
+                   for term, w in self.weights.items()}
+        td.set((group, "reward_weights"),
+               TensorDict(weights, batch_size=aggr.shape[:-1], device=aggr.device))
+        td.set((group, "target_speed"), target.clone())
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        def style_spec(shape: torch.Size, device: Any) -> Composite:
-            return Composite({k: Unbounded((*shape, 1), device=device) for k in STYLE_KEYS},
-                             shape=shape, device=device)
+        def per_key(keys: tuple[str, ...]) -> Callable[[torch.Size, Any], Composite]:
+            def spec(shape: torch.Size, device: Any) -> Composite:
+                return Composite({k: Unbounded((*shape, 1), device=device) for k in keys},
+                                 shape=shape, device=device)
+            return spec
 
-        return self.widen_specs(observation_spec, len(STYLE_KEYS), {"style": style_spec})
+        return self.widen_specs(observation_spec, len(STYLE_KEYS), {
+            "style": per_key(STYLE_KEYS),
+            "reward_weights": per_key(tuple(self.weights)),
+            "target_speed": lambda shape, device: Unbounded((*shape, 1), device=device),
+        })
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(groups={self._groups}, ranges={self.ranges}, "

@@ -15,8 +15,9 @@ realised acceleration is used, not the commanded one, so braking at a standstill
 The observation gains one column, ``w / weight_range[1]`` (0 for an empty slot, in [0, 1]
 otherwise), and ``(group, "comfort_weight")`` ``[E, n, 1]`` holds the raw weight.
 
-It adds to ``(group, "reward")``; the built-in ``style`` transform *recomputes* the reward from
-the reward terms, so put ``comfort`` after ``style`` when using both:
+It subtracts its penalty from the env's ``(group, "reward")``, so it composes with the built-in
+``style`` transform in either order (the style only feeds weights and a target speed to the
+env, which builds the reward):
 ``make_with_transforms("roundabout", [("style", {}), ("comfort", {})])``.
 """
 

@@ -1,0 +1,62 @@
+"""The reward of the traffic envs, in one place: named terms, combined with weights.
+
+The simulator reports events (:class:`~microtraffic.sim.world.StepOutput`); here they become
+signed terms, so the reward is a weighted sum with non-negative weights:
+
+* ``goal``: +1 on arrival;
+* ``crash``: -1 on a crash;
+* ``danger``: -1 for crossing a give-way line while a priority vehicle is less than the env's
+  ``danger_time`` s away;
+* ``yield_violation``: -1 per step inside a zone where the vehicle should give way while a
+  priority vehicle would need to brake harder than ``violation_brake`` m/s^2 to stop before it;
+* ``indecision``: -1 per step standing still with the way clear;
+* ``speed``: ``-min(|v - v_target| / v_target, 1)`` for a vehicle that drove in the step, with
+  ``v_target`` its target speed (the typology's cruise speed unless a style sets it).
+
+:func:`combine` is the only place where terms and weights meet. Weights are the env's
+(``reward_weights``, default :data:`NEUTRAL_WEIGHTS`), or per vehicle where an input carries
+them (``(group, "reward_weights", term)``, as the driving style writes them): a style changes
+the weights and the target speed it feeds in, never the sum.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor
+
+from microtraffic.sim.world import StepOutput
+
+__all__ = ["REWARD_TERMS", "NEUTRAL_WEIGHTS", "MIN_TARGET_SPEED", "reward_terms", "combine"]
+
+REWARD_TERMS: tuple[str, ...] = ("goal", "crash", "danger", "yield_violation", "indecision",
+                                 "speed")
+NEUTRAL_WEIGHTS: dict[str, float] = {
+    "goal": 1.0,
+    "crash": 1.0,
+    "danger": 0.2,
+    "yield_violation": 0.05,
+    "indecision": 0.01,
+    "speed": 0.01,
+}
+MIN_TARGET_SPEED = 0.1  # m/s: floor of the target speed in the speed term's denominator
+
+
+def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor) -> dict[str, Tensor]:
+    """The signed terms ``[E, N]`` of a step (see the module docstring)."""
+    target = target_speed.clamp_min(MIN_TARGET_SPEED)
+    off_target = -((speed - target).abs() / target).clamp_max(1.0)
+    return {
+        "goal": out.arrived.float(),
+        "crash": -out.crashed.float(),
+        "danger": -out.danger.float(),
+        "yield_violation": -out.yield_violation.float(),
+        "indecision": -out.standing.float(),
+        "speed": torch.where(out.acted, off_target, torch.zeros_like(off_target)),
+    }
+
+
+def combine(terms: Mapping[str, Tensor], weights: Mapping[str, float | Tensor]) -> Tensor:
+    """The reward: the weighted sum of the terms (weights are numbers or per-vehicle tensors)."""
+    return sum(weights[t] * terms[t] for t in REWARD_TERMS)  # type: ignore[return-value]

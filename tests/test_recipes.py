@@ -1,0 +1,71 @@
+"""Recipes are data: the shipped main-job recipe, files given by path, flags that override."""
+
+from __future__ import annotations
+
+import pytest
+
+from microtraffic import recipes
+from microtraffic.a3c import load_checkpoint
+from microtraffic.cli import main
+
+
+def test_the_shipped_roundabout_recipe_is_the_main_job():
+    assert "roundabout" in recipes.available_recipes()
+    r = recipes.load_recipe("roundabout")
+    assert r["env"]["name"] == "roundabout"
+    assert r["env"]["kwargs"] == {"num_envs": 16, "typologies": {"car": 8}, "dt": 0.4,
+                                  "max_vehicle_steps": 150, "danger_time": 4.0}
+    assert r["env"]["transforms"] == [["style", {}]]
+    assert r["a3c"] == {"num_workers": 2, "n_steps": 10, "gamma": 0.98, "seed": 0}
+    assert r["budget"] == {"seconds": 240}
+
+
+def test_train_with_a_recipe_and_flags_that_override_it(tmp_path):
+    out = tmp_path / "run"
+    assert main(["train", "--recipe", "roundabout", "--env", "num_envs=2", "--workers", "1",
+                 "--frames", "200", "--seed", "5", "--out", str(out), "--no-progress"]) == 0
+    data = load_checkpoint(out / "checkpoint.pt")
+    assert data["meta"]["recipe"] == "roundabout"
+    assert data["meta"]["env"]["kwargs"]["num_envs"] == 2  # --env overrides the recipe
+    assert data["meta"]["env"]["kwargs"]["danger_time"] == 4.0  # the rest is the recipe's
+    assert data["meta"]["env"]["transforms"] == [["style", {}]]
+    c = data["config"]
+    assert (c["n_steps"], c["gamma"], c["num_workers"], c["seed"]) == (10, 0.98, 1, 5)
+    assert (c["total_frames"], c["max_seconds"]) == (200, None)  # a budget flag replaces its
+
+
+def test_a_recipe_file_by_path(tmp_path):
+    path = tmp_path / "cartpole.toml"
+    path.write_text('[env]\nname = "gym"\n[env.kwargs]\nid = "CartPole-v1"\nnum_envs = 4\n'
+                    '[nets]\nhidden = [16, 16]\n[a3c]\nn_steps = 7\nnum_workers = 1\n'
+                    '[budget]\nframes = 300\n')
+    out = tmp_path / "run"
+    assert main(["train", "--recipe", str(path), "--out", str(out), "--no-progress"]) == 0
+    data = load_checkpoint(out / "checkpoint.pt")
+    assert data["meta"]["nets"]["hidden"] == [16, 16] and data["config"]["n_steps"] == 7
+    assert data["counters"]["frames"] >= 300
+
+
+@pytest.mark.parametrize("text,pattern", [
+    ('[env]\nname = "gym"\n[trainer]\nx = 1\n', r"unknown section\(s\) \['trainer'\]"),
+    ('[env]\nname = "gym"\n[a3c]\nnsteps = 3\n', r"unknown \[a3c\] option\(s\) \['nsteps'\]"),
+    ('[env]\nname = "gym"\n[budget]\nminutes = 3\n', r"unknown \[budget\] key\(s\) \['minutes'\]"),
+    ('[env]\nkwargs = {}\n', r"\[env\] needs a name"),
+    ('[env\nname = "gym"\n', "is not valid TOML"),
+])
+def test_bad_recipes_are_named(text, pattern, tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=pattern):
+        recipes.load_recipe(path)
+
+
+def test_bad_recipe_use_is_a_one_line_error(capsys):
+    assert main(["train", "--recipe", "no-such-recipe"]) == 2
+    assert "unknown recipe 'no-such-recipe'; shipped: ['roundabout']" in capsys.readouterr().err
+    assert main(["train", "gym", "--recipe", "roundabout"]) == 2
+    assert "trains env 'roundabout', not 'gym'" in capsys.readouterr().err
+    assert main(["train", "--recipe", "roundabout", "--style"]) == 2
+    assert "sets the transforms" in capsys.readouterr().err
+    assert main(["train"]) == 2
+    assert "needs an env name or --recipe" in capsys.readouterr().err
