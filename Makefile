@@ -22,7 +22,7 @@ install: venv
 	$(PIP) install -q -c constraints.txt -e .
 
 install-test: venv
-	$(PIP) install -q -c constraints.txt -e ".[test,bench]"
+	$(PIP) install -q -c constraints.txt -e ".[test,bench,ray]"
 	$(PIP) install -q -c constraints.txt --no-deps -e plugins/microtraffic-heavy-vehicles
 
 # The main job: roundabout drivers with driving styles (features mode, 2 workers, a few

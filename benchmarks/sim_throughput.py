@@ -151,6 +151,7 @@ def bench_training_loop(lanes: int, seconds: float) -> float:
 
     from microtraffic import recipes
     from microtraffic.a3c import A3C
+    from microtraffic.a3c.links import SharedMemoryLink
     from microtraffic.a3c.messages import ProgressTally, Shared
     from microtraffic.a3c.worker import _loop
 
@@ -168,7 +169,7 @@ def bench_training_loop(lanes: int, seconds: float) -> float:
         marks.append((time.perf_counter(), shared.frames.value))
         return marks[-1][0] - marks[0][0] > seconds and len(marks) > 5
 
-    _loop(0, env_factory, recipes.nets_factory(recipe), config, shared,
+    _loop(0, env_factory, recipes.nets_factory(recipe), config, SharedMemoryLink(shared),
           ProgressTally(0, 1e9), stop_here)
     (t0, f0), (t1, f1) = marks[2], marks[-1]  # after the first segments (warm-up)
     return (f1 - f0) / (t1 - t0)

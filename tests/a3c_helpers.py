@@ -51,6 +51,26 @@ def raising_cartpole(steps: int = 30) -> EnvBase:
     return TransformedEnv(cartpole(), _Fault("raise", steps))
 
 
+class _KillOnce(Transform):
+    """SIGKILLs its process after ``after`` steps unless ``marker`` exists (it creates it
+    first), so exactly one process of a run dies, and its restarted successor runs on."""
+
+    def __init__(self, marker: str, after: int) -> None:
+        super().__init__()
+        self.marker, self.after, self.steps = marker, after, 0
+
+    def _step(self, tensordict, next_tensordict):
+        self.steps += 1
+        if self.steps >= self.after and not os.path.exists(self.marker):
+            open(self.marker, "w").close()
+            os.kill(os.getpid(), signal.SIGKILL)
+        return next_tensordict
+
+
+def dying_once_cartpole(marker: str, after: int = 30) -> EnvBase:
+    return TransformedEnv(cartpole(), _KillOnce(marker, after))
+
+
 def poisoned_cartpole(after: int = 50, value: float = math.nan,
                       lasting: int | None = None) -> EnvBase:
     """CartPole whose reward turns ``value`` (NaN, inf, 1e30) after ``after`` steps."""

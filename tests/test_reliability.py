@@ -10,7 +10,7 @@ from __future__ import annotations
 import errno
 import math
 import multiprocessing
-import os
+import random
 import signal
 import subprocess
 import sys
@@ -300,8 +300,9 @@ def test_damaged_checkpoints_are_one_line_errors(tmp_path, capsys):
     assert _train_cartpole(run) == 0
     data = torch.load(run / "checkpoint.pt", weights_only=True)
     cases = {}
-    (tmp_path / "random.pt").write_bytes(os.urandom(4096))
-    cases["random.pt"] = "not a microtraffic checkpoint"
+    for seed in range(8):  # torch trips over random bytes in many ways: each is one message
+        (tmp_path / f"random{seed}.pt").write_bytes(random.Random(seed).randbytes(4096))
+        cases[f"random{seed}.pt"] = "not a microtraffic checkpoint"
     torch.save({"format": FORMAT, "nets": data["nets"]}, tmp_path / "missing.pt")
     cases["missing.pt"] = "is damaged: its 'optimizers' entry is missing"
     data["meta"]["nets"]["hidden"] = [32, 32]  # the recipe now builds other shapes

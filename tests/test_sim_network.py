@@ -130,3 +130,19 @@ def test_rectangle_overlap_matches_simple_cases():
     far = torch.tensor([[[0.0, 0.0], [3.2, 3.2]]])
     ov2 = rectangles_overlap(far, torch.tensor([[0.0, math.pi / 4]]), hl[:2], hw[:2])[0]
     assert not ov2[0, 1]
+
+
+def test_entry_lanes_carry_a_design_demand():
+    rn = RoadNetwork()
+    rn.add_lane("a", line((-50, 0), (0, 0)), arm=0, demand=450)
+    rn.add_lane("b", line((0, -50), (0, 0)), arm=1)
+    rn.add_lane("out", line((0, 0), (50, 0)), arm=2)
+    rn.connect("a", "out")
+    rn.connect("b", "out")
+    net = rn.compile()
+    assert net.entry_lanes == ["a", "b"]
+    assert net.entry_demand == (450.0, None)
+    assert intersection().entry_demand == (200.0, 100.0, 200.0, 100.0)
+    assert roundabout().entry_demand == (None, None, None)
+    with pytest.raises(ValueError, match="demand must be >= 0"):
+        rn.add_lane("c", line((0, 0), (1, 1)), demand=-5)

@@ -22,6 +22,13 @@ def yielding_merge(net):
     )
 
 
+def stop_line(w, slot, other, a, b, k):
+    """The stop line of route ``a`` at its conflict ``k`` with route ``b`` for the vehicle in
+    ``slot`` against the one in ``other``: the world's zones, grown for their footprints."""
+    p, q = int(w.size_of[slot]), int(w.size_of[other])
+    return float(w.conflicts.c_in[p, q, a, b, k])
+
+
 def make_world(net, n=8, envs=8, seed=0, **kw):
     gen = torch.Generator().manual_seed(seed)
     return World(net, [VehicleParams()] * n, envs, generator=gen, **kw)
@@ -173,8 +180,9 @@ def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0, :2] = True
     w.route[0, :2] = torch.tensor([a, b])
-    w.s[0, 0], w.v[0, 0] = float(net.c_in[a, b, k]) - 0.3, 5.0  # about to cross its line
-    w.s[0, 1], w.v[0, 1] = float(net.c_in[b, a, k]) - 5.0, 8.0  # priority car 5 m away, fast
+    # about to run its line, fast enough to be past the creep margin (1 m) after the step
+    w.s[0, 0], w.v[0, 0] = stop_line(w, 0, 1, a, b, k) - 0.3, 8.0
+    w.s[0, 1], w.v[0, 1] = stop_line(w, 1, 0, b, a, k) - 5.0, 8.0  # priority car 5 m away, fast
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 3))
     assert out.danger[0, 0] and not out.danger[0, 1]
@@ -185,7 +193,7 @@ def test_cutting_in_front_of_a_priority_vehicle_is_dangerous_and_a_violation(net
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0, :2] = True
     w.route[0, :2] = torch.tensor([a, b])
-    w.s[0, 0], w.v[0, 0] = float(net.c_in[a, b, k]) - 0.3, 5.0
+    w.s[0, 0], w.v[0, 0] = stop_line(w, 0, 1, a, b, k) - 0.3, 8.0
     w.s[0, 1], w.v[0, 1] = 1.0 + 4.5, 0.0
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 3))
@@ -200,9 +208,9 @@ def test_danger_time_sets_the_gap_that_counts_as_dangerous(net, danger_time, dan
     w.reset(torch.zeros(1, dtype=torch.bool))
     w.active[0] = True
     w.route[0] = torch.tensor([a, b])
-    w.s[0, 0], w.v[0, 0] = float(net.c_in[a, b, k]) - 0.3, 5.0  # about to cross its line
-    # priority car expected at the zone in about 3 s (5 m/s, arrival model 1 m/s^2: 19.5 m)
-    w.s[0, 1], w.v[0, 1] = float(net.c_in[b, a, k]) - 19.5 - 5.0 * 0.2, 5.0
+    w.s[0, 0], w.v[0, 0] = stop_line(w, 0, 1, a, b, k) - 0.3, 5.0  # about to cross its line
+    # priority car expected at the zone in about 3 s (cruising at 5 m/s: 15 m)
+    w.s[0, 1], w.v[0, 1] = stop_line(w, 1, 0, b, a, k) - 15.0 - 5.0 * 0.2, 5.0
     w.interaction = w._interact()
     out = w.step(torch.zeros(1, 2))
     assert 2.0 < float(out.entry_gap[0, 0]) < 4.0

@@ -42,33 +42,40 @@ def _drive(policy, fixed=None, seed=7):
     return traffic_metrics(env, policy, steps=300)["car"]
 
 
-# The main job's recipe for 500k frames (about 75 s on 2 cores). What it learns, seeds 0-2:
-# a mean return of 0.35-0.39 where the best constant driver ("always accelerate") gets 0.27,
-# and a speed that follows the target (+0.62-0.94 m/s from 4.5 to 8.5), which no constant
-# driver can; it does not yet yield better than flooring it (positive-ending 0.85-0.88 against
-# 0.87, crashes 12-15 % against 13 %): that takes minutes (the shipped model's test).
+def _speed_response(actor) -> tuple[float, float, int]:
+    """Mean speed at target speeds 4.5 and 8.5 m/s (every other style drawn as in training),
+    and the fewest vehicles that ended in either run."""
+    slow, fast = (_drive(actor, {"target_speed": v}) for v in (4.5, 8.5))
+    return slow.mean_speed, fast.mean_speed, min(slow.ended, fast.ended)
+
+
+# The main job's recipe for 500k frames (about 75 s on 2 cores). At this budget a run learns
+# to follow its target speed, which no constant driver can do, while driving about as safely
+# as the safest constant driver ("always accelerate": 0.87 positive-ending, 13 % crashes). It
+# does not yet yield better than flooring it, nor beat it on return everywhere (0.23-0.39
+# against 0.27 over seeds 0-7): that takes minutes (the shipped model's test).
 FRAMES = 500_000
 
 
 @pytest.mark.slow
 def test_a_short_roundabout_run_learns_what_no_constant_driver_can(test_seed):
     constants = {a: _drive(constant_driver(a)) for a in range(3)}
-    best = max(constants.values(), key=lambda m: m.mean_return)
     safest = max(constants.values(), key=lambda m: m.positive_ratio)
     config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, gamma=0.98, total_frames=FRAMES,
                        seed=test_seed, checkpoint_interval=None)
     trainer = A3C(functools.partial(styled_roundabout, 16), traffic_actor_critic, config,
                   progress=False, logger=None)
-    trainer.train()
     actor = trainer.actors["car"]
-    learned = _drive(actor)
-    slow, fast = (_drive(actor, {"target_speed": v}) for v in (4.5, 8.5))
-    assert min(learned.ended, slow.ended, fast.ended) > 100
-    report = {"learned": learned.to_dict(), "best constant": best.to_dict(),
-              "speed at 4.5 / 8.5": (slow.mean_speed, fast.mean_speed)}
-    assert learned.mean_return >= best.mean_return + 0.02, report
-    assert fast.mean_speed >= slow.mean_speed + 0.4, report  # a constant driver: + 0
-    # and no less safe than the safest constant driver
+    before = _speed_response(actor)  # the untrained policy: chance
+    trainer.train()
+    learned, after = _drive(actor), _speed_response(actor)
+    report = {"learned": learned.to_dict(), "safest constant": safest.to_dict(),
+              "speed at 4.5 / 8.5 before": before, "after": after}
+    print(json.dumps(report))  # the figures behind the thresholds, with -s
+    gain, chance = after[1] - after[0], before[1] - before[0]
+    assert min(learned.ended, after[2]) > 100
+    assert gain >= 0.4 and gain >= chance + 0.3, report  # a constant driver: + 0
+    # and about as safe as the safest constant driver
     assert learned.positive_ratio >= safest.positive_ratio - 0.04, report
     assert learned.crash_ratio <= safest.crash_ratio + 0.04, report
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
+from traffic_helpers import random_driver
 
 from microtraffic import envs, plugins
 from microtraffic.agents import CAR, IDMParams, IDMPolicy, Typology, idm_accel
@@ -150,8 +151,10 @@ def test_two_typologies_become_two_groups():
 
 
 def test_reward_terms_follow_the_world_events():
+    # random drivers: the IDM baseline keeps its gaps, so its danger events (nearly) never fire
     env = envs.make("roundabout", num_envs=6, seed=1, density=0.5)
-    td = env.rollout(300, IDMPolicy(env), break_when_any_done=False)
+    torch.manual_seed(0)
+    td = env.rollout(300, random_driver(), break_when_any_done=False)
     acted, nxt = td["car", "mask"][..., None], td["next", "car"]
     info, terms = nxt["info"], nxt["reward_terms"]
     assert torch.equal(terms["goal"] == 1, info["arrived"])
@@ -159,7 +162,7 @@ def test_reward_terms_follow_the_world_events():
     for t in ("goal", "crash", "danger", "yield_violation", "indecision", "speed"):
         assert (terms[t][~acted] == 0).all(), t  # nobody drove there
     assert (terms["speed"] <= 0).all() and (terms["speed"] >= -1).all()
-    assert (terms["danger"] < 0).any() or (terms["indecision"] < 0).any()  # events did fire
+    assert (terms["danger"] < 0).any() and (terms["crash"] < 0).any()  # events did fire
 
 
 def test_per_vehicle_reward_weights_in_the_input_set_the_reward():

@@ -143,8 +143,9 @@ def test_parallel_api_test_passes_in_raster_mode():
                                raster_frames=2, typologies={"car": 4})
     parallel_api_test(env, num_cycles=50)
     obs, _ = env.reset(seed=0)
-    first = next(iter(obs.values()))
+    name, first = next(iter(obs.items()))
     assert first["pixels"].shape == (5, 84, 84) and first["observation"].shape == (4,)
+    assert env.observation_space(name).contains(first) and first["pixels"].any()
 
 
 def test_pettingzoo_face_rejects_batched_worlds_and_unknown_modes():
@@ -185,6 +186,14 @@ def test_slots_are_fixed_agents_with_a_done_per_vehicle():
     assert per_slot_ends >= 10 and empty_after_end == per_slot_ends
     *_, (o, r, te, tr, i) = a_runs
     assert all(te[a] or tr[a] for a in slots.possible_agents) and not slots.agents  # horizon
+
+
+def test_slots_are_not_a_strict_parallel_env():
+    """On purpose (docs/simulator.md): a slot goes on after its vehicle's done, which the strict
+    API refuses; the vehicle face is the strict one."""
+    env = make_pettingzoo("roundabout", max_steps=200, seed=0, density=0.6, agent_mode="slots")
+    with pytest.raises(AssertionError, match=r"'car_\d'.* != "):  # agents != live agents
+        parallel_api_test(env, num_cycles=200)
 
 
 def test_slots_pass_through_supersuit_vector_wrappers():

@@ -18,7 +18,7 @@ def test_check_env_specs_raster(scenario):
     check_env_specs(env)
     td = env.reset()
     assert td["car", "pixels"].shape == (2, 4, 3 + 2, 84, 84)
-    assert td["car", "pixels"].dtype == torch.float32
+    assert td["car", "pixels"].dtype == torch.uint8  # 0/1 layers, a quarter of float32's size
     assert td["car", "observation"].shape == (2, 4, 4)
 
 

@@ -58,7 +58,7 @@ def test_the_tutorial_set_is_complete_and_well_formed():
     names = [p.name for p in NOTEBOOKS]
     assert names == ["01_a3c_from_parts.ipynb", "02_roundabout_parameter_sharing.ipynb",
                      "03_driving_styles.ipynb", "04_cars_and_trucks.ipynb",
-                     "05_write_your_own_plugin.ipynb"]
+                     "05_write_your_own_plugin.ipynb", "06_bring_your_own_algorithm.ipynb"]
     for path in NOTEBOOKS:
         nb = nbformat.read(path, as_version=4)
         nbformat.validate(nb)

@@ -15,6 +15,15 @@ from microtraffic.transforms.returns import VehicleReturns
 G = "car"
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Single-threaded torch: on shared cores, oversubscribed threads made these 10x slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _lives(td) -> dict[tuple[int, int], list[tuple[int, float]]]:
     """Hand-computed returns of a rollout ``[E, T]``: per (world, slot), every vehicle that
     ended, as (step of its end, sum of its rewards from its spawn to its end). A vehicle's life
@@ -108,12 +117,41 @@ def test_sums_carry_across_collector_batches_and_world_resets():
     hand, shown = _lives(td), _shown(td)
     _assert_same(hand, shown)
     assert sum(len(v) for v in hand.values()) >= 30
+    # right after a world's reset, every sum in it reads 0
+    after_reset = td["next", "done"][:, :-1].squeeze(-1)  # [E, T - 1]
+    assert td[G, "episode_reward"][:, 1:][after_reset].abs().sum() == 0
 
 
-def test_vehicle_returns_is_a_transform_plugin():
+def test_a_vehicle_spawning_where_one_just_ended_starts_from_zero():
+    """The env's contract allows a slot to refill in the step its vehicle ends (the built-in
+    worlds wait a step): the ended vehicle's return is shown there, the new one starts at 0."""
+    from tensordict import TensorDict
+
+    t = VehicleReturns(groups=[G])
+
+    def step(mask, is_init, prev, reward):
+        root = TensorDict({G: {"mask": torch.tensor([[mask]]),
+                               "is_init": torch.tensor([[[is_init]]]),
+                               "episode_reward": torch.tensor([[[prev]]])}}, [1])
+        nxt = TensorDict({G: {"reward": torch.tensor([[[reward]]])}}, [1])
+        return float(t._step(root, nxt)[G, "episode_reward"])
+
+    assert step(True, False, 2.0, 0.5) == 2.5  # a vehicle drives on
+    assert step(True, True, 2.5, 0.25) == 0.25  # a new vehicle in the slot: a fresh sum
+    assert step(False, False, 2.5, 0.0) == 0.0  # an empty slot
+
+
+def test_vehicle_returns_is_a_transform_plugin_and_sums_the_styled_reward():
+    """Through the registry, after the style transform (which rewrites the reward per
+    vehicle): the sums are those of the reward the agents are trained on."""
     assert "vehicle_returns" in transforms.available()
-    env = make_with_transforms("roundabout", [("vehicle_returns", {})], num_envs=1, seed=0)
-    assert (G, "episode_reward") in env.observation_spec.keys(True)
+    env = make_with_transforms("roundabout", [("style", {}), ("vehicle_returns", {})],
+                               num_envs=2, seed=0, dt=0.4)
+    torch.manual_seed(0)
+    td = env.rollout(150, break_when_any_done=False)
+    hand = _lives(td)
+    _assert_same(hand, _shown(td))
+    assert sum(len(v) for v in hand.values()) >= 15
     with pytest.raises(ValueError, match="in_kye"):
         transforms.make("vehicle_returns", in_kye="reward")
 

@@ -75,6 +75,8 @@ HYPER: dict[str, tuple[str, Any]] = {
     "return_window": ("return_window", 100),
     "checkpoint_interval": ("checkpoint_interval", 60.0),
     "max_bad_updates": ("max_bad_updates", 10),
+    "backend": ("backend", "local"),
+    "address": ("ray_address", None),
 }
 NETS_FLAGS: dict[str, tuple[str, Any]] = {  # flag dest -> (recipe["nets"] key, default)
     "nets": ("factory", "auto"),
@@ -126,6 +128,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between periodic checkpoints [60]")
     h.add_argument("--max-bad-updates", type=int,
                    help="non-finite updates of a group in a row before the run stops [10]")
+    h.add_argument("--backend", choices=("local", "ray"),
+                   help="local: worker processes on this machine; ray: Ray actors with a "
+                        "parameter server (pip install 'microtraffic[ray]') [local]")
+    h.add_argument("--address", metavar="auto|HOST:PORT",
+                   help="the Ray cluster to join (with --backend ray; default: start one here)")
     t.add_argument("--frames", type=int, default=None,
                    help=f"frame budget (lane-steps) [{DEFAULT_FRAMES:,} if no --seconds]")
     t.add_argument("--seconds", type=float, default=None, help="wall-clock budget")

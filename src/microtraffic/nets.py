@@ -158,6 +158,14 @@ def multiagent_mlp_actor_critic(
     return nets
 
 
+class _AsFloat(nn.Module):
+    """The raster's uint8 0/1 layers as float for the convolutions (as Atari pipelines keep
+    frames in uint8 and convert them in the network)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x.float()
+
+
 class _Concat(nn.Module):
     """Concatenate features along the last dimension (the raster and numeric branches)."""
 
@@ -208,7 +216,7 @@ def raster_actor_critic(
             n_conv = conv(torch.zeros(1, n_agents, channels, h, w)).shape[-1]
         k = lambda name, g=group: (g, name)  # noqa: E731
         trunk = TensorDictSequential(
-            TensorDictModule(nn.Sequential(conv, ma_mlp(n_conv, 256), nn.ReLU()),
+            TensorDictModule(nn.Sequential(_AsFloat(), conv, ma_mlp(n_conv, 256), nn.ReLU()),
                              in_keys=[k(pixels_key)], out_keys=[k("raster_features")]),
             TensorDictModule(nn.Sequential(ma_mlp(n_num, 20, (20,)), nn.ReLU()),
                              in_keys=[k(observation_key)], out_keys=[k("numeric_features")]),

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -60,7 +59,8 @@ def _read(path: Path) -> Any:
                              "(loading it could run code)") from None
         raise ValueError(f"{str(path)!r} is not a microtraffic checkpoint (not a readable "
                          "torch file)") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError):
+    except Exception:  # noqa: BLE001 -- on arbitrary bytes torch's weights-only unpickler
+        # raises whatever its stack machine trips on (IndexError, KeyError, struct.error, ...)
         raise ValueError(f"{str(path)!r} is not a microtraffic checkpoint (corrupt or not a "
                          "torch file)") from None
 

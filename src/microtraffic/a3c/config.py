@@ -10,6 +10,7 @@ from microtraffic.objectives.a3c_loss import CRITIC_COEFF, ENTROPY_COEFF, check_
 from microtraffic.optim import OPTIMIZERS
 
 UPDATE_MODES = ("n_steps", "episode")
+BACKENDS = ("local", "ray")
 # A3CConfig.paper(): Algorithm 4 to the letter, plus the A3C paper's shared RMSprop
 PAPER_PRESET: dict[str, Any] = dict(reduction="sum", critic_coeff=1.0, entropy_coeff=0.0,
                                     max_grad_norm=None, optimizer="rmsprop", lr=7e-4)
@@ -31,6 +32,11 @@ class A3CConfig:
     ``seed`` fixes the global nets' initial weights and every worker's RNGs and env seeds:
     with one worker, two runs with the same seed and frame budget end bit-identical; with
     several, the order in which their updates interleave is the only difference.
+
+    ``backend="local"`` runs the workers as processes on this machine with the global state in
+    shared memory; ``"ray"`` runs them as Ray actors with the global nets on a parameter-server
+    actor (``ray_address``: ``None`` starts a local Ray instance, ``"auto"`` or
+    ``"HOST:PORT"`` joins a running cluster; docs/distributed.md).
     """
 
     num_workers: int = 2
@@ -54,6 +60,8 @@ class A3CConfig:
     return_window: int = 20
     target_return: float | None = None
     max_bad_updates: int = 10
+    backend: Literal["local", "ray"] = "local"
+    ray_address: str | None = None
 
     def validate(self) -> A3CConfig:
         """Raise ``ValueError`` naming the first bad option; return ``self``."""
@@ -88,6 +96,10 @@ class A3CConfig:
         need(isinstance(self.max_bad_updates, int) and self.max_bad_updates > 0,
              f"max_bad_updates={self.max_bad_updates!r}; expected a positive integer")
         need(isinstance(self.seed, int), f"seed={self.seed!r}; expected an integer")
+        need(self.backend in BACKENDS,
+             f"backend={self.backend!r}; expected one of {list(BACKENDS)}")
+        need(self.ray_address is None or self.backend == "ray",
+             f"ray_address={self.ray_address!r} needs backend='ray'")
         return self
 
     @classmethod

@@ -46,6 +46,7 @@ class Progress:
     losses: dict[str, float] = field(default_factory=dict)  # latest loss terms
     first_update: float | None = None  # time.monotonic(), comparable across processes
     last_update: float | None = None
+    note: str | None = None  # a line for the person watching (e.g. where a worker started)
 
 
 @dataclass

@@ -11,11 +11,10 @@ updates are not applied).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
-import os
 import pickle
-import queue as queue_mod
 import signal
 import sys
 import tempfile
@@ -28,20 +27,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.multiprocessing as mp
 from torchrl.envs import EnvBase
 
-from microtraffic import _lifeline
 from microtraffic.a3c.checkpoint import load_checkpoint, load_nets, save_checkpoint
 from microtraffic.a3c.config import A3CConfig
-from microtraffic.a3c.messages import Failed, Finished, Message, Progress, Shared
+from microtraffic.a3c.local import JOIN_TIMEOUT, LocalBackend
+from microtraffic.a3c.messages import Failed, Finished, Message, Progress
 from microtraffic.a3c.progress import make_progress
 from microtraffic.a3c.sync import SINGLE, ActorCritic, as_learner_nets
 from microtraffic.optim import make_shared_optimizer
 
 __all__ = ["A3C", "TrainResult", "WorkerError", "LOGGERS", "STOP_SIGNALS"]
 
-_JOIN_TIMEOUT = 10.0  # seconds the workers get to finish their segment once told to stop
 LOGGERS = ("csv", "tensorboard", "wandb")
 _LOGGER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb"}
 STOP_SIGNALS = tuple(getattr(signal, s) for s in ("SIGINT", "SIGTERM", "SIGHUP")
@@ -118,10 +115,16 @@ class _StopSignals:
             sys.stderr.write(f"\n{name}: already stopping; the checkpoint is being written\n")
 
     def __enter__(self) -> _StopSignals:
+        self.install()
+        return self
+
+    def install(self) -> None:
+        """(Re)install the handlers: a library started in between may have replaced them
+        (``ray.init`` installs its own SIGTERM handler, which aborts the process)."""
         if threading.current_thread() is threading.main_thread():
             for sig in STOP_SIGNALS:
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
+                old = signal.signal(sig, self._handle)
+                self._old.setdefault(sig, old)
 
     def __exit__(self, *exc: Any) -> None:
         for sig, old in self._old.items():
@@ -146,7 +149,9 @@ class _Watch:
     def __post_init__(self) -> None:
         self.window = deque(maxlen=self.return_window)
 
-    def receive(self, msg: Message) -> None:
+    def receive(self, msg: Message | None) -> None:
+        if msg is None:
+            return
         progress = msg if isinstance(msg, Progress) else msg.progress
         rank = progress.rank
         for group, rets in progress.returns.items():
@@ -227,7 +232,7 @@ class A3C:
                                      **config.optimizer_kwargs)
             for k, net in self.global_nets.items()
         }
-        self._shared: Shared | None = None  # set while training
+        self._backend: Any = None  # the running backend, while training
 
     # -- nets --------------------------------------------------------------------------
     @property
@@ -253,15 +258,13 @@ class A3C:
 
         While training with ``lock_updates`` (the default) it is taken under the update lock,
         so the counters and the optimisers' step counts agree; lock-free (Hogwild!) runs can
-        differ by the updates in flight.
+        differ by the updates in flight. On the Ray backend the parameter server's state is
+        fetched first (the server applies one push at a time).
         """
-        shared = self._shared
-        lock = shared.lock if shared is not None else None
-        if lock is not None:
-            lock.acquire()
-        try:
-            if shared is not None:
-                self.frames, self.updates = shared.frames.value, shared.updates.value
+        backend = self._backend
+        with backend.snapshot() if backend is not None else contextlib.nullcontext():
+            if backend is not None:
+                self.frames, self.updates = backend.counters()
             return copy.deepcopy({
                 "nets": {k: net.state_dict() for k, net in self.global_nets.items()},
                 "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
@@ -270,9 +273,6 @@ class A3C:
                 "config": self.config.to_dict(),
                 "meta": self.meta,
             })
-        finally:
-            if lock is not None:
-                lock.release()
 
     def save(self, path: str | Path | None = None) -> Path:
         """Write an atomic checkpoint (default: ``output_dir/checkpoint.pt``)."""
@@ -317,6 +317,13 @@ class A3C:
                              f"{err.strerror or err}") from None
 
     # -- the run -----------------------------------------------------------------------
+    def _make_backend(self) -> Any:
+        if self.config.backend == "ray":
+            from microtraffic.a3c.ray_backend import RayBackend
+
+            return RayBackend(self)
+        return LocalBackend(self)
+
     def train(self) -> TrainResult:
         """Run the workers until the budget is spent.
 
@@ -326,43 +333,30 @@ class A3C:
         """
         cfg = self.config
         self._check_output_dir()
-        ctx = mp.get_context("spawn")
-        shared = Shared(
-            global_nets=self.global_nets,
-            optimizers=self.optimizers,
-            frames=ctx.Value("q", self.frames),
-            updates=ctx.Value("q", self.updates),
-            stop=ctx.Event(),
-            queue=ctx.Queue(),
-            lock=ctx.Lock() if cfg.lock_updates else None,
-        )
         watch = _Watch(cfg.return_window)
-        procs = [
-            ctx.Process(target=_lifeline.run_worker, name=f"a3c-worker-{r}", daemon=True,
-                        args=(r, self.env_factory, self.nets_factory, cfg, shared))
-            for r in range(cfg.num_workers)
-        ]
+        backend = self._make_backend()
         logger = self._make_logger()
         progress = make_progress(self.progress, cfg.total_frames, self.frames)
         start = time.monotonic()
         start_elapsed, start_frames = self.elapsed, self.frames
         solved_at: tuple[int, float] | None = None
-        self._shared = shared
+        self._backend = backend
         with _StopSignals() as signals:
             try:
-                os.environ[_lifeline.PARENT_ENV] = str(os.getpid())  # the workers' parent
-                for p in procs:
-                    p.start()
-                solved_at = self._watch(procs, shared, watch, signals, logger, progress,
+                backend.start()
+                signals.install()
+                solved_at = self._watch(backend, watch, signals, logger, progress,
                                         start, start_elapsed, start_frames)
             finally:
-                shared.stop.set()
-                self._shutdown(procs, shared, watch)
+                backend.request_stop()
+                backend.shutdown(watch.receive)
                 progress.close()
-                self.frames, self.updates = shared.frames.value, shared.updates.value
+                with backend.snapshot():
+                    self.frames, self.updates = backend.counters()
                 self.episodes += watch.episodes
                 self.elapsed = start_elapsed + time.monotonic() - start
-                self._shared = None
+                watch.errors += getattr(backend, "errors", [])
+                self._backend = None
             ckpt, save_error = None, None
             if self.checkpoint_path is not None:
                 try:
@@ -388,23 +382,22 @@ class A3C:
             solved_at=solved_at,
         )
 
-    def _watch(self, procs: list[Any], shared: Shared, watch: _Watch, signals: _StopSignals,
-               logger: Any, progress: Any, start: float, start_elapsed: float,
+    def _watch(self, backend: Any, watch: _Watch, signals: _StopSignals, logger: Any,
+               progress: Any, start: float, start_elapsed: float,
                start_frames: int) -> tuple[int, float] | None:
         """Read messages until every worker has finished, and stop them when it is time."""
         cfg = self.config
         last_log = last_ckpt = start
         stopped_at: float | None = None
         solved_at: tuple[int, float] | None = None
-        while len(watch.finished) < len(procs):
-            try:
-                watch.receive(shared.queue.get(timeout=0.1))
-            except queue_mod.Empty:
-                pass
-            if watch.errors or self._dead_worker(procs, shared, watch):
+        while len(watch.finished) < cfg.num_workers:
+            watch.receive(backend.receive(0.1))
+            if not watch.errors:
+                watch.errors += backend.silent_deaths(watch.finished, watch.receive)
+            if watch.errors:
                 return solved_at
             now = time.monotonic()
-            self.frames, self.updates = shared.frames.value, shared.updates.value
+            self.frames, self.updates = backend.counters()
             self.elapsed = start_elapsed + now - start
             recent = watch.recent()
             if (solved_at is None and cfg.target_return is not None
@@ -415,9 +408,9 @@ class A3C:
                 or (cfg.max_seconds is not None and now - start >= cfg.max_seconds))
             if stopped_at is None and (budget_spent or solved_at is not None
                                        or signals.received is not None):
-                shared.stop.set()
+                backend.request_stop()
                 stopped_at = now
-            if stopped_at is not None and now - stopped_at > _JOIN_TIMEOUT:
+            if stopped_at is not None and now - stopped_at > JOIN_TIMEOUT:
                 return solved_at  # a worker stuck in its env: the shutdown ends it
             fps = (self.frames - start_frames) / max(now - start, 1e-9)
             progress.update(self.frames, fps=fps, ret=recent,
@@ -430,50 +423,6 @@ class A3C:
                 last_ckpt = now
                 self.save()
         return solved_at
-
-    @staticmethod
-    def _dead_worker(procs: list[Any], shared: Shared, watch: _Watch) -> bool:
-        """A worker that exited without its final message (killed, or crashed hard)."""
-        for rank, p in enumerate(procs):
-            if rank in watch.finished or p.exitcode is None:
-                continue
-            deadline = time.monotonic() + 0.5  # its last message may still be in the pipe
-            while rank not in watch.finished and time.monotonic() < deadline:
-                try:
-                    watch.receive(shared.queue.get(timeout=0.05))
-                except queue_mod.Empty:
-                    pass
-            if rank not in watch.finished:
-                code = p.exitcode
-                watch.errors.append(f"worker {p.name} died with exit code {code}"
-                                    + (f" (signal {-code})" if code < 0 else ""))
-            if watch.errors:
-                return True
-        return False
-
-    @staticmethod
-    def _shutdown(procs: list[Any], shared: Shared, watch: _Watch) -> None:
-        """Let the workers finish (reading their last messages, so none blocks on a full
-        pipe), then terminate and kill what is left."""
-        deadline = time.monotonic() + _JOIN_TIMEOUT
-        while time.monotonic() < deadline and any(p.is_alive() for p in procs):
-            try:
-                watch.receive(shared.queue.get(timeout=0.05))
-            except queue_mod.Empty:
-                pass
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-                p.join(timeout=2)
-            if p.is_alive():
-                p.kill()
-            if p.pid is not None:
-                p.join()
-        while True:  # messages sent just before exiting
-            try:
-                watch.receive(shared.queue.get(timeout=0.05))
-            except (queue_mod.Empty, EOFError, OSError):
-                break
 
     def _log(self, logger: Any, fps: float, watch: _Watch) -> None:
         step = self.frames

@@ -8,7 +8,6 @@ skeleton; counting, messages and stopping live in the helpers below it.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import random
 import signal
@@ -27,8 +26,9 @@ from torchrl.objectives import ValueEstimators
 
 from microtraffic.a3c.config import A3CConfig
 from microtraffic.a3c.episodes import EpisodeReturns, LaneEpisodeEnds
+from microtraffic.a3c.links import GlobalLink, SharedMemoryLink
 from microtraffic.a3c.messages import Failed, Finished, ProgressTally, Shared
-from microtraffic.a3c.sync import ActorCritic, WeightCopier, as_learner_nets, push_gradients
+from microtraffic.a3c.sync import ActorCritic, as_learner_nets
 from microtraffic.objectives import A3CLoss
 
 EnvFactory = Callable[[], EnvBase]
@@ -49,14 +49,11 @@ def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModu
 
 @dataclass
 class _Learner:
-    """One group's local nets, its global nets and shared optimiser, and its loss."""
+    """One group's local nets and loss, and its non-finite bookkeeping."""
 
     name: str
     local: ActorCritic
-    global_: ActorCritic
-    optimizer: torch.optim.Optimizer
     loss: A3CLoss
-    copy: WeightCopier
     bad_terms: set[str] = field(default_factory=set)  # non-finite loss terms since the push
     bad_in_a_row: int = 0
 
@@ -86,35 +83,40 @@ class _Learner:
         return None
 
     def reset_segment(self) -> None:
-        """Drop the local gradients and re-copy the global weights (lines 7-8)."""
+        """Drop the local gradients (line 9); the caller re-copies the global weights."""
         self.local.zero_grad(set_to_none=True)
         self.bad_terms.clear()
-        self.copy()
 
 
 def run_worker(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
                config: A3CConfig, shared: Shared) -> None:
-    """Process entry point: run segments until the budget is spent or the parent says stop.
-
-    Exactly one final message reaches the parent: :class:`Finished` or :class:`Failed`.
-    """
+    """The local backend's process entry point: run segments until the budget is spent or the
+    parent says stop. Exactly one final message reaches the parent: :class:`Finished` or
+    :class:`Failed`."""
     stop_here = _install_worker_signals(shared.parent_pid)
+    run_segments(rank, env_factory, nets_factory, config, SharedMemoryLink(shared), stop_here)
+
+
+def run_segments(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory,
+                 config: A3CConfig, link: GlobalLink,
+                 stop_here: Callable[[], bool] = lambda: False) -> None:
+    """The worker on any backend: :func:`_loop` with its final message sent through ``link``."""
     torch.set_num_threads(1)  # one core per worker, or they fight for the cores
     tally = ProgressTally(rank, config.log_interval / 2)
     try:
-        _loop(rank, env_factory, nets_factory, config, shared, tally, stop_here)
+        _loop(rank, env_factory, nets_factory, config, link, tally, stop_here)
     except BaseException:
-        shared.queue.put(Failed(tally.flush(), traceback.format_exc()))
+        link.send(Failed(tally.flush(), traceback.format_exc()))
         raise SystemExit(1) from None
-    shared.queue.put(Finished(tally.flush()))
+    link.send(Finished(tally.flush()))
 
 
 def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config: A3CConfig,
-          shared: Shared, tally: ProgressTally, stop_here: Callable[[], bool]) -> None:
+          link: GlobalLink, tally: ProgressTally, stop_here: Callable[[], bool]) -> None:
     seed_everything(config.seed + 7919 * (rank + 1))
     env = env_factory()
     env.set_seed(config.seed + 1000 * (rank + 1))
-    learners = _learners(env, nets_factory, config, shared)
+    learners = _learners(env, nets_factory, config)
     returns = {key: EpisodeReturns(lr.loss.tensor_keys.reward) for key, lr in learners.items()}
     lane_ends = LaneEpisodeEnds(env.batch_size, list(returns.values()))
     actors = [lr.local.actor for lr in learners.values()]
@@ -126,48 +128,37 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
                           trust_policy=True, auto_register_policy_transforms=False,
                           use_buffers=True, return_same_td=True, track_traj_ids=False)
     try:
+        link.attach(learners)
         for learner in learners.values():
-            learner.copy()  # lines 7-8: start from the global weights
+            link.pull(learner)  # lines 7-8: start from the global weights
         for segment in collector:  # lines 13-17: n steps on every lane, with the local policy
             for key, learner in learners.items():
                 losses = learner.accumulate(segment)  # lines 18-23
                 tally.add_losses({f"{key}/{k}" if key else k: v for k, v in losses.items()})
             for key, tracker in returns.items():
                 tally.add_returns(key, tracker.update(segment))
-            frames = _count_frames(shared, segment.numel())
+            frames = link.count_frames(segment.numel())
             # lines 24-25 (every segment; Delayed A3C: once every lane has ended an episode)
             if config.update == "n_steps" or lane_ends.all_ended(segment):
-                _push(learners, config, shared, tally)
+                _push(learners, config, link, tally)
             if tally.due():
-                shared.queue.put(tally.flush())
-            if (shared.stop.is_set() or stop_here()
+                link.send(tally.flush())
+            if (link.stopping() or stop_here()
                     or (config.total_frames is not None and frames >= config.total_frames)):
                 break
     finally:
         collector.shutdown()
 
 
-def _learners(env: EnvBase, nets_factory: NetsFactory, config: A3CConfig,
-              shared: Shared) -> dict[str, _Learner]:
-    learners = {}
-    for key, (actor, critic) in as_learner_nets(nets_factory(env)).items():
-        local, global_ = ActorCritic(actor, critic), shared.global_nets[key]
-        learners[key] = _Learner(key, local, global_, shared.optimizers[key],
-                                 make_loss(config, actor, critic, key),
-                                 WeightCopier(global_, local))
-    return learners
+def _learners(env: EnvBase, nets_factory: NetsFactory, config: A3CConfig) -> dict[str, _Learner]:
+    return {key: _Learner(key, ActorCritic(actor, critic), make_loss(config, actor, critic, key))
+            for key, (actor, critic) in as_learner_nets(nets_factory(env)).items()}
 
 
-def _count_frames(shared: Shared, n: int) -> int:
-    with shared.frames.get_lock():
-        shared.frames.value += n
-        return int(shared.frames.value)
-
-
-def _push(learners: dict[str, _Learner], config: A3CConfig, shared: Shared,
+def _push(learners: dict[str, _Learner], config: A3CConfig, link: GlobalLink,
           tally: ProgressTally) -> None:
-    """Lines 24-25: each group's local gradient into its global nets, one shared optimiser
-    step each, then lines 7-8 of the next segment. A non-finite gradient is never pushed."""
+    """Lines 24-25: each group's local gradient into its global nets, one optimiser step each,
+    then lines 7-8 of the next segment. A non-finite gradient is never pushed."""
     ready = []
     for learner in learners.values():
         problem = learner.ready_to_push(config.max_grad_norm)
@@ -185,17 +176,11 @@ def _push(learners: dict[str, _Learner], config: A3CConfig, shared: Shared,
                 "global weights are unchanged. Check the env's rewards and observations."
             )
     if ready:
-        # the counter moves with the optimiser steps, so a checkpoint taken under the lock
-        # sees both at the same instant
-        with shared.lock if shared.lock is not None else contextlib.nullcontext():
-            for learner in ready:
-                push_gradients(learner.local, learner.global_)
-                learner.optimizer.step()
-            with shared.updates.get_lock():
-                shared.updates.value += 1
+        link.push(ready)
         tally.add_update()
     for learner in learners.values():
         learner.reset_segment()
+        link.pull(learner)
 
 
 def seed_everything(seed: int) -> None:

@@ -106,7 +106,6 @@ class TrafficParallelEnv(ParallelEnv):
         self._idle = {
             g: int(torch.tensor(env.typologies[g].actions).abs().argmin()) for g in env.groups
         }
-        self._empty_obs: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ spaces
     @functools.cache  # noqa: B019 -- PettingZoo wants the same object back
@@ -116,7 +115,8 @@ class TrafficParallelEnv(ParallelEnv):
         vec = spaces.Box(-np.inf, np.inf, shape=tuple(spec["observation"].shape[-1:]),
                          dtype=np.float32)
         if "pixels" in spec.keys():
-            pix = spaces.Box(0.0, 1.0, shape=tuple(spec["pixels"].shape[-3:]), dtype=np.float32)
+            dtype = torch.empty((), dtype=spec["pixels"].dtype).numpy().dtype
+            pix = spaces.Box(0, 1, shape=tuple(spec["pixels"].shape[-3:]), dtype=dtype)
             return spaces.Dict({"observation": vec, "pixels": pix})
         return vec
 
@@ -140,14 +140,14 @@ class TrafficParallelEnv(ParallelEnv):
         per step rather than one tensor lookup per agent and key."""
         groups = self.env.groups
 
-        def cat(key: tuple[str, ...], width: int | None = None) -> np.ndarray:
+        def cat(key: tuple[str, ...], rows: bool = False) -> np.ndarray:
             parts = [td.get((g, *key))[0] for g in groups]
-            parts = [p.reshape(p.shape[0], -1) if width else p.reshape(-1) for p in parts]
+            parts = [p.reshape(p.shape[0], -1) if rows else p.reshape(-1) for p in parts]
             return torch.cat(parts).cpu().numpy()
 
         out = {k: cat((k,)) for k in ("done", "terminated", "truncated", "mask", "is_init")}
         out["reward"] = cat(("reward",)) if ("reward" in td[groups[0]].keys()) else None
-        out["observation"] = cat(("observation",), width=1)
+        out["observation"] = cat(("observation",), rows=True)
         if "pixels" in td[groups[0]].keys():
             out["pixels"] = torch.cat([td.get((g, "pixels"))[0] for g in groups]).cpu().numpy()
         for k in (*INFO_FLAGS, "speed", "entry_gap"):
@@ -177,18 +177,12 @@ class TrafficParallelEnv(ParallelEnv):
         return info
 
     def _empty_observation(self, agent: str) -> Any:
-        """Zeros shaped like ``agent``'s observation (read-only: shared by all such agents)."""
-        g = self._group_of(agent)
-        if g not in self._empty_obs:
-            space = self.observation_space(agent)
-            zero = (
-                {k: np.zeros(s.shape, np.float32) for k, s in space.spaces.items()}
-                if isinstance(space, spaces.Dict) else np.zeros(space.shape, np.float32)
-            )
-            for arr in zero.values() if isinstance(zero, dict) else [zero]:
-                arr.setflags(write=False)
-            self._empty_obs[g] = zero
-        return self._empty_obs[g]
+        """Zeros shaped like ``agent``'s observation (made on lookup: only TorchRL's wrapper
+        asks, once per possible agent at reset)."""
+        space = self.observation_space(agent)
+        if isinstance(space, spaces.Dict):
+            return {k: np.zeros(s.shape, s.dtype) for k, s in space.spaces.items()}
+        return np.zeros(space.shape, space.dtype)
 
     def _empty_info(self, agent: str) -> dict[str, Any]:
         return {"speed": 0.0, **dict.fromkeys(INFO_FLAGS, False), "travel_time": 0.0,

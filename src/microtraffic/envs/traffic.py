@@ -232,7 +232,7 @@ class TrafficEnv(EnvBase):
             }
             if self.raster is not None:
                 c, h, w = self.raster.shape
-                entries["pixels"] = Unbounded((E, n, c, h, w), dtype=torch.float32, device=dev)
+                entries["pixels"] = Bounded(0, 1, (E, n, c, h, w), dtype=torch.uint8, device=dev)
             obs[g] = Composite(entries, shape=shp, device=dev)
             acts = self.typologies[g].actions
             if self.action_mode == "discrete":

@@ -87,11 +87,11 @@ def interact(
         pair_offset = (cls[:, None] * len(sizes) + cls[None, :]) * (R * R)
     fpack, bpack = conflicts  # [3, C * C * R * R, K] floats and bools
     K = fpack.shape[-1]
-    pair = pair + pair_offset
-    mirror = mirror + pair_offset.T
-    ego_t = fpack.index_select(1, pair.reshape(-1)).view(3, E, N, N, K)
-    oth_t = fpack.index_select(1, mirror.reshape(-1)).view(3, E, N, N, K)
-    ego_b = bpack.index_select(1, pair.reshape(-1)).view(3, E, N, N, K)
+    c_pair = (pair + pair_offset).reshape(-1)
+    c_mirror = (mirror + pair_offset.T).reshape(-1)
+    ego_t = fpack.index_select(1, c_pair).view(3, E, N, N, K)
+    oth_t = fpack.index_select(1, c_mirror).view(3, E, N, N, K)
+    ego_b = bpack.index_select(1, c_pair).view(3, E, N, N, K)
     valid = ego_b[0] & other[..., None]
     yields, diverge = ego_b[1], ego_b[2]
     c_in, c_pt, c_exit = ego_t[0], ego_t[1], ego_t[2]

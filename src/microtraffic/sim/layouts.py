@@ -14,6 +14,12 @@ import torch
 from microtraffic.sim.geometry import arc, bezier, line
 from microtraffic.sim.network import Lane, Network, RoadNetwork
 
+# Design demand of the intersection's arms (vehicles/hour): within the minor road's capacity
+# with room to spare (docs/simulator.md: at 1080 veh/h per arm, the density 0.3 veh/s that
+# suits the roundabout, the minor road cannot keep up and its drivers time out)
+MAJOR_DEMAND = 200.0
+MINOR_DEMAND = 100.0
+
 
 def _no_uturn(lanes: list[Lane]) -> bool:
     return lanes[0].arm is None or lanes[0].arm != lanes[-1].arm
@@ -135,10 +141,12 @@ def roundabout(
 
 
 def intersection_network(
-    arms: int = 4, arm_length: float = 40.0, lane_width: float = 3.5
+    arms: int = 4, arm_length: float = 40.0, lane_width: float = 3.5,
+    major_demand: float = MAJOR_DEMAND, minor_demand: float = MINOR_DEMAND,
 ) -> RoadNetwork:
     """Builder of an unsignalised junction: arms 0 (east) and 2 (west) form the major road,
-    arms 1 (north) and 3 (south) the minor road with give-way signs. ``arms`` 3 drops arm 3."""
+    arms 1 (north) and 3 (south) the minor road with give-way signs. ``arms`` 3 drops arm 3.
+    ``major_demand`` and ``minor_demand`` (vehicles/hour per arm) are the default demand."""
     _check_common(arms, arm_length, lane_width)
     if arms not in (3, 4):
         raise ValueError(f"intersection supports 3 or 4 arms, got {arms!r}")
@@ -158,7 +166,8 @@ def intersection_network(
         def at(x: float, y: float, u=u, t=t) -> tuple[float, float]:
             return (x * u[0] + y * t[0], x * u[1] + y * t[1])
 
-        net.add_lane(f"in{k}", line(at(arm_length, d), at(h, d)), priority=2 if major else 0, arm=k)
+        net.add_lane(f"in{k}", line(at(arm_length, d), at(h, d)), priority=2 if major else 0, arm=k,
+                     demand=major_demand if major else minor_demand)
         net.add_lane(f"out{k}", line(at(h, -d), at(arm_length, -d)), priority=0, arm=k)
     for k in range(arms):
         major = k in (0, 2)

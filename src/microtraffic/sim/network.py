@@ -42,13 +42,16 @@ CROSS, MERGE, DIVERGE = 0, 1, 2
 
 @dataclass
 class Lane:
-    """One lane centreline; ``arm`` tags the approach it belongs to (entries and exits)."""
+    """One lane centreline; ``arm`` tags the approach it belongs to (entries and exits);
+    ``demand`` is an entry lane's design arrival rate (vehicles/hour), used when the world
+    sets none."""
 
     name: str
     points: Tensor
     priority: int = 0
     arm: int | None = None
     length: float = 0.0
+    demand: float | None = None
 
 
 @dataclass
@@ -86,15 +89,21 @@ class RoadNetwork:
         *,
         priority: int = 0,
         arm: int | None = None,
+        demand: float | None = None,
     ) -> str:
-        """Add a lane centreline (points in metres, in driving direction)."""
+        """Add a lane centreline (points in metres, in driving direction). ``demand`` is the
+        design arrival rate (vehicles/hour) of an entry lane: the layout's default demand."""
         if name in self.lanes:
             raise ValueError(f"lane {name!r} already exists")
         pts = _as_points(points)
         length = float(cumulative_length(pts)[-1])
         if length <= 0:
             raise ValueError(f"lane {name!r} has zero length")
-        self.lanes[name] = Lane(name, pts, int(priority), arm, length)
+        if demand is not None and not float(demand) >= 0:
+            raise ValueError(f"lane {name!r}: demand must be >= 0 (vehicles/hour), got "
+                             f"{demand!r}")
+        demand = None if demand is None else float(demand)
+        self.lanes[name] = Lane(name, pts, int(priority), arm, length, demand)
         self.successors[name] = []
         self.predecessors[name] = []
         return name
@@ -181,6 +190,12 @@ class Network:
     extras: dict = field(default_factory=dict)
     c_kind: Tensor | None = None  # [R, R, K] int8: CROSS, MERGE or DIVERGE
     lane_yield: Tensor | None = None  # [lanes, lanes] bool: lane a gives way to lane b
+
+    @property
+    def entry_demand(self) -> tuple[float | None, ...]:
+        """Design arrival rate of each entry lane (vehicles/hour; None: not set)."""
+        by_name = {lane.name: lane for lane in self.lanes}
+        return tuple(by_name[name].demand for name in self.entry_lanes)
 
     @property
     def num_routes(self) -> int:

@@ -51,7 +51,7 @@ class Rasterizer:
         self.world = world
         self.size, self.extent, self.frames, self.step = int(size), float(extent), int(frames), step
         self.res = self.extent / self.size
-        self.dtype = torch.float32
+        self.dtype = torch.uint8  # 0/1 layers: a quarter of float32's memory and traffic
         self.shape = (3 + self.frames, self.size, self.size)
         static = self._precompute()  # [R, Q, 3, H * W] uint8 0/1
         self.Q = static.shape[1]
@@ -205,7 +205,7 @@ class Rasterizer:
         hit = (col >= 0) & (col < W) & (row >= 0) & (row < H)
         base = ((e_i * n + i_i) * C + 3 + f_i) * HW
         flat = base[:, None] + row * W + col
-        out.view(-1)[flat[hit]] = 1.0
+        out.view(-1)[flat[hit]] = 1
         return out.view(E, n, C, H, W)
 
 

@@ -39,7 +39,9 @@ STANDING_SPEED = 0.5  # m/s: below it a vehicle is standing
 STANDING_LOOKAHEAD = 10.0  # m: how far before a stop line standing still counts as waiting
 STANDING_CLEAR_TIME = 4.0  # s: a priority vehicle further away than this leaves the way clear
 STANDING_CLEAR_GAP = 10.0  # m: a leader further ahead than this leaves the way clear
+ARRIVAL_SPEED = 5.0  # m/s a slower vehicle is expected to pull away to (arrival times)
 SECONDS_PER_HOUR = 3600.0
+DEFAULT_DENSITY = 0.3  # vehicles/s per entry (1080 veh/h) where neither world nor layout says
 WAITING_PER_ENTRY = 8  # arrivals per entry that may wait off the map for admission
 
 
@@ -65,14 +67,16 @@ class WorldConfig:
 
     ``dt`` (s) is the physics step and the decision interval. ``demand`` is the arrival rate
     at every entry in vehicles/hour (Poisson), or one rate per entry in the layout's entry
-    order (``inf``: always one waiting); when it is None, ``density`` gives it in vehicles/s
-    (the older option; ``density=0.3`` is 1080 veh/h). ``max_vehicle_steps`` is a vehicle's
-    time limit (steps); ``spawn_speed`` (m/s) its entry speed; ``danger_time`` (s) and
-    ``violation_brake`` (m/s^2) set when the ``danger`` and ``yield_violation`` events fire.
+    order (``inf``: always one waiting); ``density`` is the older form of it, in vehicles/s
+    (``0.3`` is 1080 veh/h). Without either, an entry arrives at its lane's design demand
+    (:meth:`RoadNetwork.add_lane <microtraffic.sim.network.RoadNetwork.add_lane>`), else at
+    ``DEFAULT_DENSITY``. ``max_vehicle_steps`` is a vehicle's time limit (steps);
+    ``spawn_speed`` (m/s) its entry speed; ``danger_time`` (s) and ``violation_brake``
+    (m/s^2) set when the ``danger`` and ``yield_violation`` events fire.
     """
 
     dt: float = 0.2
-    density: float = 0.3
+    density: float | None = None
     demand: float | tuple[float, ...] | None = None
     max_vehicle_steps: int = 300
     spawn_speed: float = 5.0
@@ -82,9 +86,11 @@ class WorldConfig:
     def __post_init__(self) -> None:
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0 (seconds), got {self.dt!r}")
-        if not self.density >= 0:
+        if self.density is not None and not self.density >= 0:
             raise ValueError(
                 f"density must be >= 0 (vehicles per second per entry), got {self.density!r}")
+        if self.density is not None and self.demand is not None:
+            raise ValueError("give demand (vehicles/hour) or density (vehicles/s), not both")
         if self.demand is not None:
             rates = (self.demand,) if isinstance(self.demand, (int, float)) else self.demand
             try:
@@ -97,17 +103,6 @@ class WorldConfig:
                     f"demand must be >= 0 (vehicles per hour per entry), got {self.demand!r}")
             if not isinstance(self.demand, (int, float)):
                 object.__setattr__(self, "demand", rates)  # lists from recipes: hashable
-
-    def arrival_rates(self, n_entries: int) -> tuple[float, ...]:
-        """Arrival rate of each of ``n_entries`` entries, in vehicles/s."""
-        if self.demand is None:
-            return (float(self.density),) * n_entries
-        if isinstance(self.demand, (int, float)):
-            return (float(self.demand) / SECONDS_PER_HOUR,) * n_entries
-        if len(self.demand) != n_entries:
-            raise ValueError(f"demand lists {len(self.demand)} rates, but the layout has "
-                             f"{n_entries} entries")
-        return tuple(float(x) / SECONDS_PER_HOUR for x in self.demand)
         if not self.danger_time > 0:
             raise ValueError(f"danger_time must be > 0 (seconds), got {self.danger_time!r}")
         if not self.violation_brake > 0:
@@ -118,6 +113,21 @@ class WorldConfig:
         if isinstance(self.max_vehicle_steps, bool) or int(self.max_vehicle_steps) < 1:
             raise ValueError(
                 f"max_vehicle_steps must be >= 1, got {self.max_vehicle_steps!r}")
+
+    def arrival_rates(self, layout: Sequence[float | None]) -> tuple[float, ...]:
+        """Arrival rate of every entry, in vehicles/s, given the layout's design demands
+        ``layout`` (vehicles/hour per entry, None where unset)."""
+        n_entries = len(layout)
+        if self.demand is None:
+            if self.density is not None:
+                return (float(self.density),) * n_entries
+            return tuple(DEFAULT_DENSITY if d is None else d / SECONDS_PER_HOUR for d in layout)
+        if isinstance(self.demand, (int, float)):
+            return (float(self.demand) / SECONDS_PER_HOUR,) * n_entries
+        if len(self.demand) != n_entries:
+            raise ValueError(f"demand lists {len(self.demand)} rates, but the layout has "
+                             f"{n_entries} entries")
+        return tuple(float(x) / SECONDS_PER_HOUR for x in self.demand)
 
 
 class World:
@@ -149,10 +159,10 @@ class World:
         # conflict zones for the sizes of vehicles in this world (cached on the layout)
         sizes = sorted({(float(p.length), float(p.width)) for p in slots})
         size_of = torch.tensor([sizes.index((float(p.length), float(p.width))) for p in slots])
-        tables = vehicle_conflicts(net, sizes).to(self.device)
+        tables = self.conflicts = vehicle_conflicts(net, sizes).to(self.device)
+        self.size_of = size_of.to(self.device)  # [N] slot -> index into the tables' sizes
         self._conflicts, self._junctions = tables.pack(), tables.junctions()
         C, R = len(sizes), net.num_routes
-        self._size_of = size_of.to(self.device)
         self._pair_offset = ((size_of[:, None] * C + size_of[None, :]) * (R * R)).to(self.device)
         self.net = net.to(self.device)
         self.E, self.N = int(num_envs), len(slots)
@@ -199,7 +209,7 @@ class World:
             for name in net.entry_lanes
         )
         self._short_entries = entry_len < self.spawn_clear + 1.0
-        rates = torch.tensor(config.arrival_rates(n_entries), dtype=torch.float64)
+        rates = torch.tensor(config.arrival_rates(net.entry_demand), dtype=torch.float64)
         self.arrival_rate = rates.float().to(self.device)  # vehicles/s per entry
         self._p_arrival = (-torch.expm1(-rates * self.dt)).float().to(self.device)
         E, N = self.E, self.N
@@ -214,7 +224,7 @@ class World:
         self.steps = torch.zeros(E, dtype=torch.long, **z)
         self.target_speed = self.cruise.expand(E, N).clone()
         # arrivals waiting off the map: per entry a ring of arrival steps, its head and length
-        self.queue = torch.zeros(E, n_entries, WAITING_PER_ENTRY, dtype=torch.float64, **z)
+        self.queue = torch.zeros(E, n_entries, WAITING_PER_ENTRY, **f)
         self.queue_head = torch.zeros(E, n_entries, dtype=torch.long, **z)
         self.waiting = torch.zeros(E, n_entries, dtype=torch.long, **z)
         self.arrivals = torch.zeros(E, n_entries, dtype=torch.long, **z)  # counted per entry
@@ -231,9 +241,9 @@ class World:
 
     def _interact(self) -> Interaction:
         return interact(self.net, self.route, self.s, self.v, self.length, self.alive(),
-                        arrival_speed=self.target_speed, conflicts=self._conflicts,
+                        arrival_speed=self._expected_speed(), conflicts=self._conflicts,
                         pair_offset=self._pair_offset, junctions=self._junctions,
-                        size_of=self._size_of)
+                        size_of=self.size_of)
 
     def _route_point(self, s: Tensor) -> Tensor:
         """Point ``[E, N, 2]`` at arc position ``s`` of every slot's route (linear between the
@@ -245,6 +255,11 @@ class World:
         base = self.route * net.num_samples + i0
         pts = net.points.reshape(-1, 2)
         return torch.lerp(pts[base], pts[base + 1], frac)
+
+    def _expected_speed(self) -> Tensor:
+        """The speed others expect each vehicle to reach on its way to a conflict: its own,
+        or, when slower, ``ARRIVAL_SPEED`` (it may pull away), not above its target."""
+        return torch.maximum(self.v, self.target_speed.clamp_max(ARRIVAL_SPEED))
 
     def pose(self, s: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Centre ``[E, N, 2]`` and heading ``[E, N]`` of every slot's body.
@@ -317,27 +332,23 @@ class World:
         its start keeps its turn instead of handing every freed slot to the others (which
         starved minor roads); with slots to spare, entries do not wait for each other."""
         E, ne, W = self.E, self.n_entries, WAITING_PER_ENTRY
-        k = torch.arange(ne, device=self.device)
         new = self._rand(E, ne) < self._p_arrival
         fits = new & (self.waiting < W)
-        tail = (self.queue_head + self.waiting) % W  # [E, ne]
-        now = self.steps.double()[:, None].expand(E, ne)
-        self.queue = self.queue.scatter(2, tail[..., None],
-                                        torch.where(fits, now, self.queue.gather(
-                                            2, tail[..., None])[..., 0])[..., None])
+        tail = ((self.queue_head + self.waiting) % W)[..., None]  # [E, ne, 1]
+        now = self.steps.to(self.queue.dtype)[:, None].expand(E, ne)
+        kept = self.queue.gather(2, tail)[..., 0]
+        self.queue = self.queue.scatter(2, tail, torch.where(fits, now, kept)[..., None])
         self.waiting = self.waiting + fits.long()
         self.arrivals = self.arrivals + new.long()
         self.lost = self.lost + (new & ~fits).long()
-        # the earliest heads (ties: a random order) claim the free slots
+        # the earliest heads (ties in a random order) claim the free slots
         head_time = self.queue.gather(2, self.queue_head[..., None])[..., 0]
         head_time = torch.where(self.waiting > 0, head_time, torch.inf)
-        key = head_time + 0.5 * self._rand(E, ne)
-        rank = key.argsort(1).argsort(1)
+        rank = (head_time + 0.5 * self._rand(E, ne)).argsort(1).argsort(1)
         claim = (rank < eligible.sum(1, keepdim=True)) & (self.waiting > 0)
         admit = claim & ~self._entry_blocked()
         self.queue_head = torch.where(admit, (self.queue_head + 1) % W, self.queue_head)
         self.waiting = self.waiting - admit.long()
-        del k
         return self._place(admit, eligible)
 
     def _place(self, request: Tensor, eligible: Tensor) -> Tensor:

@@ -14,7 +14,8 @@ vehicle that ever used a slot. :class:`VehicleReturns` keeps one sum per *vehicl
 
 Like ``RewardSum`` it is stateless: the running sums travel in the tensordict (TorchRL's
 ``step_mdp`` carries them to the next step), so collectors, batched envs and segment
-boundaries need nothing special.
+boundaries need nothing special. Put it after the transforms that change the reward (the
+``style`` transform), so that it sums the reward the agents are trained on.
 """
 
 from __future__ import annotations
@@ -93,18 +94,13 @@ class VehicleReturns(Transform):
     # -- Transform hooks ---------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
                ) -> TensorDictBase:
-        lanes = None if tensordict is None else tensordict.get("_reset", None)
+        # every vehicle in a reset world is new; for a partial reset, TorchRL keeps the other
+        # worlds' entries itself (EnvBase._update_during_reset)
         for g in self.groups:
-            like = tensordict_reset.get((g, "is_init")).to(torch.float32)
-            zeros = torch.zeros_like(like)
-            prev = None if tensordict is None else tensordict.get((g, self.sum_name), None)
-            if lanes is None or prev is None:
-                value = zeros  # fresh worlds: every vehicle in them is new
-            else:  # a partial reset: the other lanes' vehicles drive on
-                reset = lanes.reshape(*lanes.shape[:tensordict_reset.ndim],
-                                      *([1] * (like.ndim - tensordict_reset.ndim)))
-                value = torch.where(reset, zeros, prev.to(zeros.dtype))
-            tensordict_reset.set((g, self.sum_name), value)
+            like = tensordict_reset.get((g, "is_init"))
+            spec = self._sum_spec(g)
+            tensordict_reset.set((g, self.sum_name),
+                                 torch.zeros(like.shape, dtype=spec.dtype, device=like.device))
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase

@@ -6,9 +6,10 @@ traffic gives way; on the major road, the left turn into the stem gives way to o
 straight traffic. Right-hand traffic, single lanes, no U-turns.
 
 The junction is roomier than the built-in intersection's (stop lines ``1.5 * lane_width + 10``
-metres from the centre instead of ``+ 2``): a rigid 10 m truck body on a tight turn cuts into
-the neighbouring lanes, and with the tighter box IDM drivers crash there (measured: 26 car and
-37 truck crashes in 16 worlds x 600 steps with 4 cars + 2 trucks, against 0 and 2 here).
+metres from the centre instead of ``+ 2``), so that trucks turn at a larger radius. The
+simulator sizes conflict zones for the vehicles in the world (a 10 m truck's body cuts the
+inside of a turn), so IDM drivers do not crash on either (README: the measured figures). Unless
+the env is given ``demand=`` or ``density=``, vehicles arrive at the design demand below.
 """
 
 from __future__ import annotations
@@ -22,6 +23,11 @@ from microtraffic.envs.traffic import TrafficEnv
 from microtraffic.sim import Network, RoadNetwork, bezier, line
 
 Point = tuple[float, float]
+
+# design demand (vehicles/hour per arm): what the env uses unless given ``demand=`` or
+# ``density=``; within the stem's capacity (README: at 1080 veh/h per arm its drivers time out)
+MAJOR_DEMAND = 200.0
+STEM_DEMAND = 100.0
 
 # priorities of the connector lanes (higher wins at a crossing or merge)
 _MAJOR_STRAIGHT_OR_RIGHT, _MAJOR_LEFT, _MINOR_RIGHT, _MINOR_LEFT = 3, 2, 1, 0
@@ -75,7 +81,8 @@ def t_junction_network(
             return (x * u[0] + y * t[0], x * u[1] + y * t[1])
 
         net.add_lane(f"in{k}", line(at(arm_length, d), at(h, d)),
-                     priority=2 if k in major else 0, arm=k)
+                     priority=2 if k in major else 0, arm=k,
+                     demand=MAJOR_DEMAND if k in major else STEM_DEMAND)
         net.add_lane(f"out{k}", line(at(h, -d), at(arm_length, -d)), priority=0, arm=k)
     for k, (u, t) in frames.items():
         start = (h * u[0] + d * t[0], h * u[1] + d * t[1])
@@ -125,8 +132,8 @@ def make_t_junction(
     """Entry point of the ``t_junction`` env: a :class:`TrafficEnv` on :func:`t_junction`.
 
     Takes the same common keyword arguments as ``make("roundabout", ...)`` (``num_envs``,
-    ``typologies``, ``obs_mode``, ``seed``, ``device``, ``density``, ...), passed to
-    :class:`~microtraffic.envs.traffic.TrafficEnv`.
+    ``typologies``, ``obs_mode``, ``seed``, ``device``, ``demand``, ``density``, ...), passed
+    to :class:`~microtraffic.envs.traffic.TrafficEnv`.
     """
     size = None if junction_size is None else float(junction_size)
     net = t_junction(float(stem_angle), float(arm_length), float(lane_width), size)

@@ -1,0 +1,324 @@
+"""The Ray backend: A3C workers as Ray actors, the global nets on a parameter-server actor.
+
+The same worker loop runs on every backend (:func:`microtraffic.a3c.worker.run_segments`); on
+this one its :class:`~microtraffic.a3c.links.GlobalLink` is a :class:`ParameterServerLink`:
+
+* :class:`ParameterServer` (one actor per run) holds each group's global nets and optimiser
+  and the frame and update counters. Ray runs an actor's calls one at a time, so a push (local
+  gradients in, one optimiser step per group, the new weights out) is atomic, as the local
+  backend's lock makes it: Algorithm 5's per-group learners, asynchronous, with no barrier
+  between workers.
+* :class:`RayWorker` actors run the worker loop; their messages (progress, the final
+  ``Finished``/``Failed``) reach the parent through a Ray queue. A worker actor that dies is
+  restarted by Ray and its loop starts again from the global weights (the parent logs it).
+* The parent (:class:`RayBackend`, driven by :class:`~microtraffic.a3c.trainer.A3C` exactly as
+  the local backend is) copies the server's state into its own global nets to checkpoint, so
+  Ray and local checkpoints are one format. If the server dies, the run ends with a clear
+  error and the last checkpoint stays as it was.
+
+What Ray lacks and this module adds is only the gradient push: Ray (like TorchRL's
+``RayCollector``) moves data and weights, not gradients. Ray is the optional extra
+``microtraffic[ray]``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import sys
+import time
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import TensorDict
+
+from microtraffic.a3c.config import A3CConfig
+from microtraffic.a3c.messages import Message, Progress
+from microtraffic.a3c.sync import ActorCritic, as_learner_nets
+from microtraffic.optim import make_shared_optimizer
+
+if TYPE_CHECKING:
+    from microtraffic.a3c.trainer import A3C
+    from microtraffic.a3c.worker import _Learner
+
+__all__ = ["ParameterServer", "ParameterServerLink", "RayBackend", "RayWorker", "ray_available"]
+
+WORKER_RESTARTS = 3  # times Ray restarts a worker actor that died
+
+
+def ray_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
+
+
+def _ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("backend='ray' needs Ray: pip install 'microtraffic[ray]'") from None
+    return ray
+
+
+class _ServerState:
+    """The parameter server's state (a plain class, wrapped by ``ray.remote`` below)."""
+
+    def __init__(self, env_factory: Any, nets_factory: Any, config: A3CConfig,
+                 state: dict[str, Any]) -> None:
+        torch.set_num_threads(1)
+        env = env_factory()
+        try:
+            nets = as_learner_nets(nets_factory(env))
+        finally:
+            env.close()
+        self.nets = {k: ActorCritic(a, c) for k, (a, c) in nets.items()}
+        self.optimizers = {k: make_shared_optimizer(config.optimizer, net.parameters(),
+                                                    config.lr, **config.optimizer_kwargs)
+                           for k, net in self.nets.items()}
+        for k, net in self.nets.items():
+            net.load_state_dict(state["nets"][k])
+            self.optimizers[k].load_state_dict(state["optimizers"][k])
+        self.frames, self.updates = int(state["frames"]), int(state["updates"])
+        self.stop = False
+        self.starts: dict[int, int] = {}
+
+    def weights(self) -> dict[str, TensorDict]:
+        return {k: TensorDict.from_module(net).data.clone() for k, net in self.nets.items()}
+
+    def push(self, grads: dict[str, list[torch.Tensor | None]]) -> tuple[dict[str, TensorDict],
+                                                                        bool]:
+        """One optimiser step per group with the worker's gradients; the new weights back."""
+        for k, group_grads in grads.items():
+            for p, g in zip(self.nets[k].parameters(), group_grads, strict=True):
+                p.grad = g
+            self.optimizers[k].step()
+        self.updates += 1
+        return {k: TensorDict.from_module(self.nets[k]).data.clone() for k in grads}, self.stop
+
+    def add_frames(self, n: int) -> tuple[int, bool]:
+        self.frames += n
+        return self.frames, self.stop
+
+    def request_stop(self) -> None:
+        self.stop = True
+
+    def stopping(self) -> bool:
+        return self.stop
+
+    def started(self, rank: int) -> int:
+        """A worker (re)started its loop; returns how many times it has."""
+        self.starts[rank] = self.starts.get(rank, 0) + 1
+        return self.starts[rank]
+
+    def counters(self) -> tuple[int, int, dict[int, int]]:
+        return self.frames, self.updates, dict(self.starts)
+
+    def state(self) -> dict[str, Any]:
+        return {"nets": {k: net.state_dict() for k, net in self.nets.items()},
+                "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
+                "frames": self.frames, "updates": self.updates}
+
+
+class ParameterServerLink:
+    """A worker's link to the parameter server (see :class:`~microtraffic.a3c.links.GlobalLink`)."""
+
+    def __init__(self, server: Any, queue: Any) -> None:
+        self.server, self.queue = server, queue
+        self._weights: dict[str, TensorDict] = {}
+        self._targets: dict[str, TensorDict] = {}
+        self._stop = False
+        self._last_poll = time.monotonic()
+
+    def attach(self, learners: dict[str, _Learner]) -> None:
+        ray = _ray()
+        self._targets = {k: TensorDict.from_module(lr.local).data for k, lr in learners.items()}
+        self._weights = ray.get(self.server.weights.remote())
+
+    def pull(self, learner: _Learner) -> None:
+        self._targets[learner.name].update_(self._weights[learner.name])
+
+    def push(self, ready: list[_Learner]) -> None:
+        ray = _ray()
+        grads = {lr.name: [p.grad for p in lr.params] for lr in ready}
+        weights, self._stop = ray.get(self.server.push.remote(grads))
+        self._weights.update(weights)
+
+    def count_frames(self, n: int) -> int:
+        total, self._stop = _ray().get(self.server.add_frames.remote(n))
+        return int(total)
+
+    def send(self, message: Message) -> None:
+        self.queue.put(message)
+
+    def stopping(self) -> bool:
+        return self._stop
+
+
+class _WorkerActor:
+    """One worker actor (a plain class, wrapped by ``ray.remote`` below)."""
+
+    def run(self, rank: int, env_factory: Any, nets_factory: Any, config: A3CConfig,
+            server: Any, queue: Any) -> str:
+        from microtraffic.a3c.worker import run_segments
+
+        ray = _ray()
+        starts = ray.get(server.started.remote(rank))
+        node = ray.get_runtime_context().get_node_id()
+        queue.put(Progress(rank, note=f"worker {rank} started on node {node[:8]} "
+                                      f"(host {socket.gethostname()}, pid {os.getpid()}, "
+                                      f"start {starts})"))
+        try:
+            run_segments(rank, env_factory, nets_factory, config,
+                         ParameterServerLink(server, queue))
+        except SystemExit:
+            pass  # the Failed message is sent; the parent raises
+        return node
+
+
+def _remote_classes() -> tuple[Any, Any]:
+    ray = _ray()
+    server = ray.remote(num_cpus=0)(_ServerState)
+    worker = ray.remote(num_cpus=1, max_restarts=WORKER_RESTARTS,
+                        max_task_retries=WORKER_RESTARTS)(_WorkerActor)
+    return server, worker
+
+
+ParameterServer = _ServerState  # the actor's class, for readers and type checkers
+RayWorker = _WorkerActor
+
+
+class RayBackend:
+    """The parent side of a Ray run (the same methods as :class:`~.local.LocalBackend`)."""
+
+    def __init__(self, trainer: A3C) -> None:
+        self.trainer = trainer
+        self.config = trainer.config
+        self.errors: list[str] = []
+        self._started_ray = False
+        self.server: Any = None
+        self.queue: Any = None
+        self.workers: list[Any] = []
+        self.runs: list[Any] = []
+        self.nodes: dict[int, str] = {}
+        self._counters = (trainer.frames, trainer.updates)
+        self._starts: dict[int, int] = {}
+
+    def start(self) -> None:
+        ray = _ray()
+        from ray.util.queue import Queue
+
+        if not ray.is_initialized():
+            address = self.config.ray_address
+            # the factories' modules must import on the workers: this process's path travels
+            # with the job (on other machines, install the packages there or use py_modules)
+            runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}}
+            if address is None:
+                ray.init(include_dashboard=False, log_to_driver=False,
+                         num_cpus=max(self.config.num_workers, 1), runtime_env=runtime_env)
+            else:
+                ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+            self._started_ray = True
+        server_cls, worker_cls = _remote_classes()
+        t = self.trainer
+        state = {"nets": {k: n.state_dict() for k, n in t.global_nets.items()},
+                 "optimizers": {k: o.state_dict() for k, o in t.optimizers.items()},
+                 "frames": t.frames, "updates": t.updates}
+        self.server = server_cls.remote(t.env_factory, t.nets_factory, self.config, state)
+        self.queue = Queue()
+        self.workers = [worker_cls.options(scheduling_strategy="SPREAD").remote()
+                        for _ in range(self.config.num_workers)]
+        self.runs = [w.run.remote(r, t.env_factory, t.nets_factory, self.config, self.server,
+                                  self.queue) for r, w in enumerate(self.workers)]
+
+    def receive(self, timeout: float) -> Message | None:
+        from ray.util.queue import Empty
+
+        try:
+            msg = self.queue.get(timeout=timeout)
+        except Empty:
+            return None
+        note = getattr(msg, "note", None)
+        if note:
+            sys.stderr.write(note + "\n")
+        return msg
+
+    def _server_call(self, method: str, *args: Any) -> Any:
+        ray = _ray()
+        try:
+            return ray.get(getattr(self.server, method).remote(*args), timeout=60)
+        except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
+            cause = " ".join(str(err).split())[:300]
+            raise RuntimeError(f"the parameter server is gone ({type(err).__name__}: {cause}); "
+                               "the last checkpoint was kept as it was") from None
+
+    def counters(self) -> tuple[int, int]:
+        if self.server is None:
+            return self._counters
+        frames, updates, starts = self._server_call("counters")
+        for rank, n in starts.items():
+            if n > self._starts.get(rank, 1):
+                sys.stderr.write(f"worker {rank} was restarted by Ray (start {n})\n")
+        self._starts = starts
+        self._counters = (frames, updates)
+        return self._counters
+
+    def request_stop(self) -> None:
+        if self.server is not None:
+            with contextlib.suppress(Exception):
+                self._server_call("request_stop")
+
+    @contextlib.contextmanager
+    def snapshot(self) -> Iterator[None]:
+        """The server's state copied into the parent's global nets and optimisers."""
+        if self.server is not None:
+            state = self._server_call("state")
+            t = self.trainer
+            for k, net in t.global_nets.items():
+                net.load_state_dict(state["nets"][k])
+                t.optimizers[k].load_state_dict(state["optimizers"][k])
+            self._counters = (state["frames"], state["updates"])
+        yield
+
+    def silent_deaths(self, finished: set[int], receive: Any) -> list[str]:
+        """A worker's loop that ended without its final message, after Ray gave up on it."""
+        ray = _ray()
+        done, _ = ray.wait(self.runs, num_returns=len(self.runs), timeout=0)
+        errors = []
+        for ref in done:
+            rank = self.runs.index(ref)
+            if rank in finished:
+                continue
+            try:
+                self.nodes[rank] = ray.get(ref)
+            except Exception as err:  # the actor died more often than Ray restarts it
+                receive(self.receive(0.5))
+                if rank not in finished:
+                    errors.append(f"worker {rank} died and was not restarted: "
+                                  f"{type(err).__name__}: {str(err).splitlines()[0]}")
+        return errors
+
+    def shutdown(self, receive: Any) -> None:
+        ray = _ray()
+        deadline = time.monotonic() + 30
+        pending = list(self.runs)
+        while pending and time.monotonic() < deadline:
+            receive(self.receive(0.05))
+            done, pending = ray.wait(pending, num_returns=len(pending), timeout=0)
+        while (msg := self.receive(0.05)) is not None:
+            receive(msg)
+        for ref, rank in zip(self.runs, range(len(self.runs))):
+            with contextlib.suppress(Exception):
+                self.nodes.setdefault(rank, ray.get(ref, timeout=0))
+        try:
+            with self.snapshot():
+                pass
+        except RuntimeError as err:
+            self.errors.append(str(err))
+        for actor in [*self.workers, self.server]:
+            with contextlib.suppress(Exception):
+                ray.kill(actor)
+        self.server = None
+        if self._started_ray:
+            ray.shutdown()
