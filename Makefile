@@ -24,6 +24,7 @@ install: venv
 install-test: venv
 	$(PIP) install -q -c constraints.txt -e ".[test,bench,ray]"
 	$(PIP) install -q -c constraints.txt --no-deps -e plugins/microtraffic-heavy-vehicles
+	$(PIP) install -q -c constraints.txt -e plugins/microtraffic-sumo
 
 # The main job: roundabout drivers with driving styles (features mode, 2 workers, a few
 # minutes), then a style sweep against the IDM baseline, written to $(DEMO)/report.
@@ -43,7 +44,8 @@ lint: install-test
 	$(BIN)/ruff check src tests benchmarks plugins tutorials
 
 test: install-test lint
-	$(BIN)/python -m pytest -q tests plugins/microtraffic-heavy-vehicles/tests
+	$(BIN)/python -m pytest -q tests plugins/microtraffic-heavy-vehicles/tests \
+		plugins/microtraffic-sumo/tests
 
 bench: install-test
 	$(BIN)/python benchmarks/a3c_cartpole.py

@@ -36,3 +36,20 @@ def test_bad_input_is_a_clear_error(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
     assert main(["train", "gym", "id=NoSuchEnv-v0", "--frames", "10", "--no-progress"]) == 2
     assert "unknown gymnasium id 'NoSuchEnv-v0'" in capsys.readouterr().err
+
+
+def test_evaluate_on_another_registered_env(tmp_path, capsys):
+    """--env-name: the pretrained roundabout drivers on the intersection (same groups and
+    specs), the checkpoint's kwargs the intersection takes, IDM as the baseline column."""
+    import json
+
+    report = tmp_path / "report"
+    assert main(["evaluate", "--pretrained", "--env-name", "intersection", "--steps", "60",
+                 "--sweep", "aggressiveness=0.5", "--report", str(report), "--no-gif"]) == 0
+    assert "intersection does not take the checkpoint's num_envs" in capsys.readouterr().err
+    data = json.loads((report / "metrics.json").read_text())
+    assert data["meta"]["env"] == "intersection"
+    rows = data["sweeps"]["aggressiveness"]
+    assert set(rows) == {"learned", "idm"}
+    assert main(["evaluate", "--pretrained", "--env-name", "nowhere"]) == 2
+    assert "nowhere" in capsys.readouterr().err

@@ -146,6 +146,10 @@ def test_two_typologies_become_two_groups():
     env = TrafficEnv(envs.traffic._cached_roundabout(3, 15.0, 40.0, 3.5, None), num_envs=2,
                      typologies={CAR: 4, bus: 2}, seed=0)
     assert env.groups == ["car", "bus"]
+    assert env.group_map == {"car": ["car_0", "car_1", "car_2", "car_3"],
+                             "bus": ["bus_0", "bus_1"]}
+    for g, agents in env.group_map.items():  # one name per slot along the agent dimension
+        assert env.full_observation_spec[g].shape == (2, len(agents))
     check_env_specs(env)
     assert env.action_spec["bus", "action"].space.n == 3
 

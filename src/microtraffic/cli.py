@@ -168,13 +168,18 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--env", type=_kv, action="append", default=[], metavar="KEY=VALUE",
                    help="override a keyword argument of the checkpoint's env, e.g. arms=4 "
                         "radius=20 density=0.5 (another layout or demand); repeatable")
+    e.add_argument("--env-name", default=None, metavar="NAME",
+                   help="evaluate on another registered env with the same groups and specs "
+                        "(e.g. sumo-roundabout from the SUMO plugin): it gets the checkpoint's "
+                        "env kwargs that it takes; its own drivers are the baseline")
     e.add_argument("--seed", type=int, default=0, help="seed of the evaluation envs and policy")
     e.add_argument("--stochastic", action="store_true",
                    help="sample actions instead of taking the mode of the policy")
     e.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="style sweep, e.g. aggressiveness=0,0.25,0.5,0.75,1")
     e.add_argument("--report", type=Path, default=None, help="report folder for sweeps")
-    e.add_argument("--no-idm", action="store_true", help="skip the IDM baseline in sweeps")
+    e.add_argument("--no-idm", action="store_true",
+                   help="skip the baseline drivers (IDM, or the env's own) in sweeps")
     e.add_argument("--no-gif", action="store_true", help="skip the episode GIF")
 
     sub.add_parser("plugins", help="list every installed plugin")
@@ -328,6 +333,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.num_envs is not None:
         overrides["num_envs"] = args.num_envs
     spec = recipes.env_spec_of(data, **overrides)
+    if args.env_name is not None:
+        spec = _other_env(spec, args.env_name, keep=overrides)
     torch.manual_seed(args.seed)
     env = recipes.env_factory({"env": spec})()
     env.set_seed(args.seed)
@@ -352,11 +359,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return _sweep_report(args, data, spec, policy.actors, env)
 
 
+def _other_env(spec: dict[str, Any], name: str, keep: dict[str, Any]) -> dict[str, Any]:
+    """``spec`` moved onto env ``name``: the checkpoint's kwargs that it takes (its default
+    lane count unless given), the dropped ones named on stderr."""
+    factory = plugins.load(plugins.ENVS, name)
+    accepted = plugins.accepted_kwargs(factory)
+    kwargs, dropped = {}, []
+    for k, v in spec["kwargs"].items():
+        if k in keep or (k != "num_envs" and (accepted is None or k in accepted)):
+            kwargs[k] = v
+        else:
+            dropped.append(k)
+    if dropped:
+        print(f"microtraffic evaluate: {name} does not take the checkpoint's "
+              f"{', '.join(sorted(dropped))}; using its defaults", file=sys.stderr)
+    return {**spec, "name": name, "kwargs": kwargs}
+
+
 def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str, Any],
                   actors: dict[str, Any], env: Any) -> int:
     from microtraffic.eval.report import summary_table, write_report
     from microtraffic.eval.sweep import (
         StyleExtrapolationWarning,
+        baseline_drivers,
         check_sweep_values,
         parse_sweep,
         style_sweep,
@@ -370,6 +395,10 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
     ranges = trained_ranges(spec)
     group = next(iter(actors))
     num_envs = spec["kwargs"].get("num_envs", 1)
+    baseline = baseline_drivers(spec["name"])[0]
+    gif = not args.no_gif and args.env_name is None
+    if args.env_name is not None:
+        env.close()  # the sweeps build their own (SUMO: one simulation per process)
     results: dict[str, dict[str, Any]] = {}
     for key, values in sweeps:
         with warnings.catch_warnings():  # extrapolation was reported above
@@ -379,17 +408,17 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
                                   deterministic=not args.stochastic)
         results[key] = {"learned": learned}
         if not args.no_idm:
-            results[key]["idm"] = style_sweep(spec, None, key, values, steps=args.steps,
-                                              num_envs=num_envs, seed=args.seed, idm=True)
+            results[key][baseline] = style_sweep(spec, None, key, values, steps=args.steps,
+                                                 num_envs=num_envs, seed=args.seed, idm=True)
     out = args.report or Path(args.checkpoint).parent / "report"
     source = f"pretrained:{Path(args.checkpoint).name}" if args.pretrained else str(args.checkpoint)
-    write_report(out, results, group=group, meta={"checkpoint": source,
+    write_report(out, results, group=group, meta={"checkpoint": source, "env": spec["name"],
                                                   "steps": args.steps, "seed": args.seed,
                                                   "actions": "sampled" if args.stochastic
                                                   else "mode",
                                                   "counters": data["counters"]},
                  trained_ranges=ranges)
-    if not args.no_gif:
+    if gif:
         _episode_gif(env, list(actors.values()), out / "episode.gif", args.seed)
     print(summary_table(results, group, ranges))
     print(f"report: {out}")

@@ -46,6 +46,8 @@ if TYPE_CHECKING:
 __all__ = ["ParameterServer", "ParameterServerLink", "RayBackend", "RayWorker", "ray_available"]
 
 WORKER_RESTARTS = 3  # times Ray restarts a worker actor that died
+SERVER_POLL = 30.0  # s between notes while a parameter-server call is unanswered
+SERVER_PATIENCE = 600.0  # s of silence after which the server counts as gone
 
 
 def ray_available() -> bool:
@@ -245,13 +247,26 @@ class RayBackend:
         return msg
 
     def _server_call(self, method: str, *args: Any) -> Any:
+        """A call to the server; a slow answer (a loaded machine) is waited for, with a note,
+        up to ``SERVER_PATIENCE`` s; only a dead actor (or that silence) ends the run."""
         ray = _ray()
-        try:
-            return ray.get(getattr(self.server, method).remote(*args), timeout=60)
-        except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError) as err:
-            cause = " ".join(str(err).split())[:300]
-            raise RuntimeError(f"the parameter server is gone ({type(err).__name__}: {cause}); "
-                               "the last checkpoint was kept as it was") from None
+        ref = getattr(self.server, method).remote(*args)
+        waited = 0.0
+        while True:
+            try:
+                return ray.get(ref, timeout=SERVER_POLL)
+            except ray.exceptions.GetTimeoutError:
+                waited += SERVER_POLL
+                if waited >= SERVER_PATIENCE:
+                    raise RuntimeError(f"the parameter server did not answer {method!r} for "
+                                       f"{waited:.0f} s; the last checkpoint was kept as it "
+                                       "was") from None
+                sys.stderr.write(f"the parameter server has not answered {method!r} for "
+                                 f"{waited:.0f} s; waiting\n")
+            except ray.exceptions.RayActorError as err:
+                cause = " ".join(str(err).split())[:300]
+                raise RuntimeError(f"the parameter server is gone ({type(err).__name__}: "
+                                   f"{cause}); the last checkpoint was kept as it was") from None
 
     def counters(self) -> tuple[int, int]:
         if self.server is None:

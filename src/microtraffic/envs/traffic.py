@@ -264,6 +264,14 @@ class TrafficEnv(EnvBase):
     def dt(self) -> float:
         return self.world.dt
 
+    @property
+    def group_map(self) -> dict[str, list[str]]:
+        """Agent names of each group, ``{"car": ["car_0", ..., "car_7"]}``: one per slot, in
+        slot order along the group's agent dimension (what VMAS and TorchRL's
+        ``PettingZooWrapper`` call ``group_map``; a slot hosts one vehicle after another)."""
+        return {g: [f"{g}_{i}" for i in range(sl.stop - sl.start)]
+                for g, sl in self.group_slices.items()}
+
     def set_target_speed(self, group: str, speed: torch.Tensor) -> None:
         """Per-agent target speed ``[E, n]`` (m/s) of the speed reward term for ``group``'s
         current vehicles (reset to the typology's cruise speed when a vehicle spawns)."""

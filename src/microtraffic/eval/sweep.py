@@ -23,8 +23,39 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from microtraffic.envs import make_with_transforms
 from microtraffic.eval.metrics import TrafficMetrics, traffic_metrics
 
-__all__ = ["style_sweep", "check_sweep", "check_sweep_values", "parse_sweep", "trained_ranges",
-           "StyleExtrapolationWarning"]
+__all__ = ["style_sweep", "baseline_drivers", "check_sweep", "check_sweep_values",
+           "parse_sweep", "trained_ranges", "StyleExtrapolationWarning"]
+
+
+def baseline_drivers(env_name: str) -> tuple[str, dict[str, Any]]:
+    """The baseline column of env ``env_name``: ``(label, env kwargs)``.
+
+    microtraffic's own envs: ``("idm", {})``, the IDM + gap-acceptance drivers of
+    :class:`~microtraffic.agents.IDMPolicy` in the learner slots. An env plugin whose world
+    has rule-based drivers of its own names them on its factory, ``factory.baseline_drivers =
+    (label, kwargs)``: with those kwargs the env drives its learner slots itself and ignores
+    the actions (the SUMO plugin: ``("sumo", {"drivers": "sumo"})``).
+    """
+    from microtraffic import plugins
+
+    own = getattr(plugins.load(plugins.ENVS, env_name), "baseline_drivers", None)
+    if own is None:
+        return "idm", {}
+    label, kwargs = own
+    return str(label), dict(kwargs)
+
+
+class _IdleActions(TensorDictModuleBase):
+    """Writes the zero action of every group: for envs whose own drivers ignore it."""
+
+    def __init__(self, env: Any) -> None:
+        super().__init__()
+        self.action_spec = env.full_action_spec
+        self.in_keys: list[Any] = []
+        self.out_keys = list(self.action_spec.keys(True, True))
+
+    def forward(self, tensordict: Any) -> Any:
+        return tensordict.update(self.action_spec.zero())
 
 
 class StyleExtrapolationWarning(UserWarning):
@@ -108,11 +139,12 @@ def check_sweep_values(env_spec: Mapping[str, Any], key: str, values: Sequence[f
     return messages
 
 
-def _env(env_spec: Mapping[str, Any], key: str, value: float, seed: int, num_envs: int):
+def _env(env_spec: Mapping[str, Any], key: str, value: float, seed: int, num_envs: int,
+         extra: Mapping[str, Any] | None = None):
     style = _style_kwargs(env_spec) or {}
     style = {**style, "fixed": {**style.get("fixed", {}), key: value}, "seed": seed}
     transforms = [(n, style if n == "style" else kw) for n, kw in env_spec["transforms"]]
-    kwargs = {**env_spec["kwargs"], "num_envs": num_envs, "seed": seed}
+    kwargs = {**env_spec["kwargs"], "num_envs": num_envs, "seed": seed, **(extra or {})}
     return make_with_transforms(env_spec["name"], transforms=transforms, **kwargs)
 
 
@@ -128,7 +160,8 @@ def style_sweep(
     idm: bool = False,
     deterministic: bool = True,
 ) -> list[tuple[float, dict[str, TrafficMetrics]]]:
-    """Metrics per swept value, for the learned ``actors`` or (``idm=True``) the IDM baseline.
+    """Metrics per swept value, for the learned ``actors`` or (``idm=True``) the env's
+    baseline drivers (:func:`baseline_drivers`: IDM on microtraffic's own envs).
 
     ``env_spec`` is ``{"name", "kwargs", "transforms"}`` as stored in a checkpoint's meta;
     ``deterministic`` as in :func:`~microtraffic.eval.metrics.traffic_metrics`. A value outside
@@ -139,18 +172,25 @@ def style_sweep(
     if not idm:
         for message in messages:
             warnings.warn(message, StyleExtrapolationWarning, stacklevel=2)
+    if not idm and not actors:
+        raise ValueError("style_sweep needs actors unless idm=True")
+    own = baseline_drivers(env_spec["name"])[1] if idm else {}
     out = []
     for value in values:
         torch.manual_seed(seed)
-        env = _env(env_spec, key, float(value), seed, num_envs)
-        if idm:
-            from microtraffic.agents import IDMParams, IDMPolicy
+        env = _env(env_spec, key, float(value), seed, num_envs, own)
+        try:
+            if idm and own:  # the env's own drivers: the actions are ignored
+                policy: TensorDictModuleBase = _IdleActions(env)
+            elif idm:
+                from microtraffic.agents import IDMParams, IDMPolicy
 
-            style = {"aggressiveness": 0.5, "target_speed": None, key: float(value)}
-            policy: TensorDictModuleBase = IDMPolicy(env.base_env, IDMParams.from_style(**style))
-        else:
-            if not actors:
-                raise ValueError("style_sweep needs actors unless idm=True")
-            policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
-        out.append((float(value), traffic_metrics(env, policy, steps, deterministic=deterministic)))
+                style = {"aggressiveness": 0.5, "target_speed": None, key: float(value)}
+                policy = IDMPolicy(env.base_env, IDMParams.from_style(**style))
+            else:
+                policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
+            metrics = traffic_metrics(env, policy, steps, deterministic=deterministic)
+        finally:
+            env.close()  # an env may hold a simulator process (one per process for SUMO)
+        out.append((float(value), metrics))
     return out
