@@ -48,6 +48,27 @@ Against the targets, on an idle machine: highway-env >= 1000x is met (2,869x); f
 raster >= 30k is met only with ``--tune-allocator`` (34k at 256 envs with 1 thread, 43k / 56k
 at 64 / 256 envs with 2), not with the default allocator (11-12k).
 
+The raster rows above are of the float32 raster. With uint8 layers and the training-loop rows
+(the main job's styled roundabout, 8 cars per lane: the bare env step against one training
+worker's collect + loss + backward + push through ``SharedMemoryLink``, per lane count), one
+``--quick --no-peers --threads 1`` run printed, with other jobs on both cores (load average
+4.8, so compare within a row only):
+
+=================================  =======  =======  =======  =======
+num_envs                           1        64       256      1024
+=================================  =======  =======  =======  =======
+features, 1 thread                 2,573    75,741   -        273,497
+raster (uint8), 1 thread           2,332    32,234   17,301   -
+=================================  =======  =======  =======  =======
+
+==========================  =====  =====  =====  =====
+lanes                       1      4      16     64
+==========================  =====  =====  =====  =====
+env step alone, lane-st/s   115    330    1,065  9,405
+one training worker         55     268    832    5,348
+ratio (target 0.7)          0.48   0.81   0.78   0.57
+==========================  =====  =====  =====  =====
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.
