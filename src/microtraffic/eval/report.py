@@ -56,20 +56,20 @@ def _rows(sweep: Sweep, group: str, key: str | None = None,
     return rows
 
 
-def _strict(data: Any) -> Any:
+def strict_json(data: Any) -> Any:
     """``data`` with NaN and infinities as ``None``: strict JSON has no such numbers."""
     if isinstance(data, float):
         return data if math.isfinite(data) else None
     if isinstance(data, Mapping):
-        return {k: _strict(v) for k, v in data.items()}
+        return {k: strict_json(v) for k, v in data.items()}
     if isinstance(data, (list, tuple)):
-        return [_strict(v) for v in data]
+        return [strict_json(v) for v in data]
     return data
 
 
 def _write_json(path: Path, data: Any) -> None:
     with atomic_open(path, "w") as f:
-        json.dump(_strict(data), f, indent=2, allow_nan=False)
+        json.dump(strict_json(data), f, indent=2, allow_nan=False)
 
 
 def _cell(x: Any, width: int) -> str:

@@ -445,27 +445,35 @@ class World:
 
     def _events(self, it: Interaction, acted: Tensor, s_prev: Tensor
                 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """``danger``, ``yield_violation`` and ``standing`` per vehicle, and the accepted gap
-        (s) of the vehicles that crossed a give-way line in this step (NaN for the others)."""
-        s = self.s
-        # crossing a give-way stop line in this step
-        c_in = it.d_stop + s[:, :, None, None]  # stop line position on the own route
-        crossed = it.yields & (s_prev[:, :, None, None] <= c_in) & (s[:, :, None, None] > c_in)
-        coming = crossed & it.other_coming
-        t_other = torch.where(coming, it.other_time, torch.inf)
-        gap = t_other.amin((-1, -2))
-        entry_gap = torch.where(crossed.any(-1).any(-1), gap, torch.full_like(s, math.nan))
-        entry_gap = torch.where(torch.isinf(entry_gap), torch.full_like(s, math.nan), entry_gap)
-        danger = (gap < self.danger_time) & acted
-        # forcing a priority vehicle to brake hard
-        vj = self.v[:, None, :, None]
-        need = vj * vj / (2 * it.other_d_stop.clamp_min(MIN_STOP_DISTANCE))
-        violating = it.yields & it.ego_occ & it.other_before & (need > self.violation_brake)
-        violation = violating.any(-1).any(-1) & acted
-        # standing still although nothing is in the way
-        near_stop = it.ego_before & (it.d_stop < STANDING_LOOKAHEAD)
-        blocked = near_stop & (it.other_occ | (it.yields & it.other_coming
-                                               & (it.other_time < STANDING_CLEAR_TIME)))
-        clear = ~blocked.any(-1).any(-1) & (it.leader_gap > STANDING_CLEAR_GAP)
-        standing = acted & (self.v < STANDING_SPEED) & clear
-        return danger, violation, standing, entry_gap
+        return step_events(it, self.s, s_prev, self.v, acted, self.danger_time,
+                           self.violation_brake)
+
+
+def step_events(it: Interaction, s: Tensor, s_prev: Tensor, v: Tensor, acted: Tensor,
+                danger_time: float, violation_brake: float
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``danger``, ``yield_violation`` and ``standing`` ``[E, N]`` of a step that moved the
+    vehicles from ``s_prev`` to ``s`` (speeds ``v``, relations ``it`` at the step's start), and
+    the accepted gap (s) of the vehicles that crossed a give-way line in it (NaN for the
+    others). Public so that other simulators' envs (the SUMO plugin) report the same events."""
+    # crossing a give-way stop line in this step
+    c_in = it.d_stop + s[:, :, None, None]  # stop line position on the own route
+    crossed = it.yields & (s_prev[:, :, None, None] <= c_in) & (s[:, :, None, None] > c_in)
+    coming = crossed & it.other_coming
+    t_other = torch.where(coming, it.other_time, torch.inf)
+    gap = t_other.amin((-1, -2))
+    entry_gap = torch.where(crossed.any(-1).any(-1), gap, torch.full_like(s, math.nan))
+    entry_gap = torch.where(torch.isinf(entry_gap), torch.full_like(s, math.nan), entry_gap)
+    danger = (gap < danger_time) & acted
+    # forcing a priority vehicle to brake hard
+    vj = v[:, None, :, None]
+    need = vj * vj / (2 * it.other_d_stop.clamp_min(MIN_STOP_DISTANCE))
+    violating = it.yields & it.ego_occ & it.other_before & (need > violation_brake)
+    violation = violating.any(-1).any(-1) & acted
+    # standing still although nothing is in the way
+    near_stop = it.ego_before & (it.d_stop < STANDING_LOOKAHEAD)
+    blocked = near_stop & (it.other_occ | (it.yields & it.other_coming
+                                           & (it.other_time < STANDING_CLEAR_TIME)))
+    clear = ~blocked.any(-1).any(-1) & (it.leader_gap > STANDING_CLEAR_GAP)
+    standing = acted & (v < STANDING_SPEED) & clear
+    return danger, violation, standing, entry_gap

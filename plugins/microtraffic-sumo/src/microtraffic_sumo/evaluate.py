@@ -30,7 +30,7 @@ import torch
 
 from microtraffic import plugins
 from microtraffic.eval.metrics import TrafficMetrics, traffic_metrics
-from microtraffic.eval.report import summary_table, write_report
+from microtraffic.eval.report import strict_json, summary_table, write_report
 from microtraffic.eval.sweep import check_sweep_values, trained_ranges
 from microtraffic.recipes import env_spec_of, load_policy
 from microtraffic_sumo.outputs import PET_CRITICAL, TTC_CRITICAL, summarise
@@ -173,21 +173,11 @@ def evaluate(
             "sumo": sumo}
     write_report(out, results, group=group, meta=meta,
                  trained_ranges={k: v for k, v in ranges.items() if sweep and k in sweep})
-    (out / "sumo_metrics.json").write_text(json.dumps(_strict(sumo), indent=2))
+    (out / "sumo_metrics.json").write_text(json.dumps(strict_json(sumo), indent=2, allow_nan=False))
     table = transfer_table(results, sumo, group)
     (out / "transfer.md").write_text(table + "\n")
     return {"report": out, "results": results, "sumo": sumo, "table": table,
             "summary": summary_table(results, group)}
-
-
-def _strict(data: Any) -> Any:
-    if isinstance(data, float):
-        return data if math.isfinite(data) else None
-    if isinstance(data, Mapping):
-        return {k: _strict(v) for k, v in data.items()}
-    if isinstance(data, (list, tuple)):
-        return [_strict(v) for v in data]
-    return data
 
 
 def _fmt(x: Any, digits: int = 3) -> str:

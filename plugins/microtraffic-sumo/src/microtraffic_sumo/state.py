@@ -12,7 +12,6 @@ microtraffic world).
 from __future__ import annotations
 
 import inspect
-import math
 from typing import cast
 
 import numpy as np
@@ -21,15 +20,7 @@ from torch import Tensor
 
 from microtraffic.sim.interaction import Interaction, interact
 from microtraffic.sim.network import Network, vehicle_conflicts
-from microtraffic.sim.world import (
-    ARRIVAL_SPEED,
-    MIN_STOP_DISTANCE,
-    STANDING_CLEAR_GAP,
-    STANDING_CLEAR_TIME,
-    STANDING_LOOKAHEAD,
-    STANDING_SPEED,
-    World,
-)
+from microtraffic.sim.world import ARRIVAL_SPEED, World, step_events
 
 __all__ = ["SumoState", "events"]
 
@@ -107,23 +98,6 @@ class SumoState:
 
 def events(it: Interaction, s: Tensor, s_prev: Tensor, v: Tensor, acted: Tensor,
            danger_time: float, violation_brake: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``danger``, ``yield_violation``, ``standing`` ``[E, N]`` and the accepted entry gap (s,
-    NaN unless a give-way line was crossed) of a step, as microtraffic's world reports them."""
-    c_in = it.d_stop + s[:, :, None, None]
-    crossed = it.yields & (s_prev[:, :, None, None] <= c_in) & (s[:, :, None, None] > c_in)
-    coming = crossed & it.other_coming
-    t_other = torch.where(coming, it.other_time, torch.inf)
-    gap = t_other.amin((-1, -2))
-    entry_gap = torch.where(crossed.any(-1).any(-1), gap, torch.full_like(s, math.nan))
-    entry_gap = torch.where(torch.isinf(entry_gap), torch.full_like(s, math.nan), entry_gap)
-    danger = (gap < danger_time) & acted
-    vj = v[:, None, :, None]
-    need = vj * vj / (2 * it.other_d_stop.clamp_min(MIN_STOP_DISTANCE))
-    violating = it.yields & it.ego_occ & it.other_before & (need > violation_brake)
-    violation = violating.any(-1).any(-1) & acted
-    near_stop = it.ego_before & (it.d_stop < STANDING_LOOKAHEAD)
-    blocked = near_stop & (it.other_occ | (it.yields & it.other_coming
-                                           & (it.other_time < STANDING_CLEAR_TIME)))
-    clear = ~blocked.any(-1).any(-1) & (it.leader_gap > STANDING_CLEAR_GAP)
-    standing = acted & (v < STANDING_SPEED) & clear
-    return danger, violation, standing, entry_gap
+    """``danger``, ``yield_violation``, ``standing`` ``[E, N]`` and the accepted entry gap of a
+    step: microtraffic's own :func:`~microtraffic.sim.world.step_events`."""
+    return step_events(it, s, s_prev, v, acted, danger_time, violation_brake)
