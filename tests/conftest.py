@@ -34,3 +34,15 @@ def test_seed() -> int:
     """The seed of the learning tests: ``MICROTRAFFIC_TEST_SEED`` (default 0), so each can be
     run with several seeds before its threshold is trusted."""
     return int(os.environ.get("MICROTRAFFIC_TEST_SEED", "0"))
+
+
+@pytest.fixture
+def one_thread():
+    """Single-threaded torch (``pytestmark = pytest.mark.usefixtures("one_thread")``): on shared
+    cores, oversubscribed threads made the PettingZoo and returns tests 10x slower."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

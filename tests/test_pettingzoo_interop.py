@@ -10,19 +10,13 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import TransformedEnv
+from traffic_helpers import constant_driver
 
 from microtraffic.envs import make
 from microtraffic.envs.pettingzoo_face import make_pettingzoo
 from microtraffic.transforms import VehicleReturns
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Single-threaded torch: on shared cores, oversubscribed threads made these 10x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _wrapper(max_steps: int, seed: int, **kw):
@@ -90,15 +84,6 @@ RECIPE = dict(dt=0.4, max_vehicle_steps=150, danger_time=4.0, reward_weights={"s
 CRUISE = 8.0
 
 
-class _Always(nn.Module):
-    def __init__(self, action: int) -> None:
-        super().__init__()
-        self.action = action
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return torch.full(observation.shape[:-1], self.action, dtype=torch.long)
-
-
 class _SB3(nn.Module):
     """A trained SB3 model as a TorchRL policy module: the mode of its action distribution."""
 
@@ -146,7 +131,7 @@ def test_sb3_ppo_learns_on_the_slot_face_through_supersuit(test_seed):
     model.learn(30_000)
 
     seed = 1000 + test_seed  # unseen traffic
-    trivial = {f"always {a}": _drive(_Always(a), seed) for a in range(3)}
+    trivial = {f"always {a}": _drive(constant_driver(a).module, seed) for a in range(3)}
     learned = _drive(_SB3(model), seed)
     best = max(trivial, key=lambda k: trivial[k]["return"])
     # seeds 0-9: see the report in docs/simulator.md ("Stable-Baselines3 through SuperSuit")

@@ -243,3 +243,16 @@ def test_custom_action_set():
 def test_reward_thresholds_reach_the_world():
     env = make_roundabout(num_envs=1, danger_time=4.0, violation_brake=2.5)
     assert env.world.danger_time == 4.0 and env.world.violation_brake == 2.5
+
+
+def test_world_rules_come_as_world_or_as_its_fields_not_both():
+    from microtraffic.sim import WorldConfig
+
+    env = TrafficEnv(envs.traffic._cached_roundabout(3, 15.0, 40.0, 3.5, None), num_envs=1,
+                     dt=0.4, danger_time=3.0)
+    assert (env.world.dt, env.world.danger_time) == (0.4, 3.0)
+    with pytest.raises(TypeError, match=r"TrafficEnv.__init__\(\) got an unexpected keyword "
+                                        r"argument 'dtt'"):
+        make_roundabout(dtt=0.4)
+    with pytest.raises(ValueError, match=r"pass world= or the world options \['dt'\]"):
+        make_roundabout(world=WorldConfig(dt=0.4), dt=0.2)

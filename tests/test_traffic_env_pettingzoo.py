@@ -17,13 +17,7 @@ from microtraffic.envs.pettingzoo_face import make_pettingzoo
 INFO_KEYS = {"speed", "arrived", "crashed", "timed_out", "travel_time", "entry_gap"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Single-threaded torch: on shared cores, oversubscribed threads made these 10x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.mark.parametrize("scenario", ["roundabout", "intersection"])

@@ -15,13 +15,7 @@ from microtraffic.transforms.returns import VehicleReturns
 G = "car"
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Single-threaded torch: on shared cores, oversubscribed threads made these 10x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _lives(td) -> dict[tuple[int, int], list[tuple[int, float]]]:

@@ -15,7 +15,6 @@ metric ever sees a transition of an empty slot.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -37,7 +36,6 @@ from microtraffic.sim.features import OWN_STATE, features, num_features, numeric
 from microtraffic.sim.network import Network, RoadNetwork
 from microtraffic.sim.world import World, WorldConfig
 
-WORLD_OPTIONS = {f.name for f in dataclasses.fields(WorldConfig)}
 OBS_MODES = ("features", "raster")
 ACTION_MODES = ("discrete", "continuous")
 INFO_FLAGS = ("arrived", "crashed", "timed_out")
@@ -128,15 +126,7 @@ class TrafficEnv(EnvBase):
         if not learners:
             raise ValueError("typologies must name at least one learning typology")
         extra = _counts(background, "background")
-        if world is None:
-            unknown = sorted(set(world_options) - WORLD_OPTIONS)
-            if unknown:
-                raise TypeError(f"TrafficEnv.__init__() got an unexpected keyword argument "
-                                f"{unknown[0]!r}")
-            world = WorldConfig(**world_options)
-        elif world_options:
-            raise ValueError(f"pass world= or the world options {sorted(world_options)}, "
-                             "not both")
+        world = WorldConfig.resolve(world, world_options, "TrafficEnv.__init__")
         weights = dict(NEUTRAL_WEIGHTS)
         for k, w in (reward_weights or {}).items():
             if k not in REWARD_TERMS:

@@ -16,7 +16,7 @@ from microtraffic.sim.layouts import (
 )
 from microtraffic.sim.network import Lane, Network, RoadNetwork
 from microtraffic.sim.vehicle import VehicleParams
-from microtraffic.sim.world import StepOutput, World
+from microtraffic.sim.world import StepOutput, World, WorldConfig
 
 __all__ = [
     "Interaction",
@@ -26,6 +26,7 @@ __all__ = [
     "StepOutput",
     "VehicleParams",
     "World",
+    "WorldConfig",
     "arc",
     "bezier",
     "interact",

@@ -17,9 +17,11 @@ would need to brake harder than ``violation_brake`` m/s^2 to stop before it) and
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -113,6 +115,21 @@ class WorldConfig:
         if isinstance(self.max_vehicle_steps, bool) or int(self.max_vehicle_steps) < 1:
             raise ValueError(
                 f"max_vehicle_steps must be >= 1, got {self.max_vehicle_steps!r}")
+
+    @classmethod
+    def resolve(cls, world: WorldConfig | None, options: Mapping[str, Any],
+                owner: str) -> WorldConfig:
+        """``world``, or one built from its fields given as keyword arguments of ``owner``
+        (an env's ``__init__``): an unknown field is a ``TypeError``, both at once an error."""
+        if world is None:
+            fields = {f.name for f in dataclasses.fields(cls)}
+            unknown = sorted(set(options) - fields)
+            if unknown:
+                raise TypeError(f"{owner}() got an unexpected keyword argument {unknown[0]!r}")
+            return cls(**options)
+        if options:
+            raise ValueError(f"pass world= or the world options {sorted(options)}, not both")
+        return world
 
     def arrival_rates(self, layout: Sequence[float | None]) -> tuple[float, ...]:
         """Arrival rate of every entry, in vehicles/s, given the layout's design demands

@@ -47,7 +47,6 @@ output; SUMO drivers of the slots get the style the transform drew one step afte
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import math
 import os
@@ -84,7 +83,6 @@ from microtraffic_sumo.vtypes import DRIVER_TYPE, LEARNER_TYPE, Style, style_att
 __all__ = ["SumoEnv", "make_sumo", "make_sumo_roundabout", "OUTPUT_KINDS", "no_uturn",
            "process_counts"]
 
-WORLD_OPTIONS = {f.name for f in dataclasses.fields(WorldConfig)}
 DRIVERS = ("learned", "sumo")
 OUTPUT_KINDS = ("tripinfo", "collisions", "ssm")
 SSM_MEASURES = "TTC PET"
@@ -262,15 +260,7 @@ class SumoEnv(EnvBase):
             raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}")
         if torch.device(device).type != "cpu":
             raise ValueError(f"device={device!r}: SUMO envs run on the CPU")
-        if world is None:
-            unknown = sorted(set(world_options) - WORLD_OPTIONS)
-            if unknown:
-                raise TypeError(f"SumoEnv.__init__() got an unexpected keyword argument "
-                                f"{unknown[0]!r}")
-            world = WorldConfig(**world_options)
-        elif world_options:
-            raise ValueError(f"pass world= or the world options {sorted(world_options)}, "
-                             "not both")
+        world = WorldConfig.resolve(world, world_options, "SumoEnv.__init__")
         if route_files and (world.density is not None or world.demand is not None):
             raise ValueError("with route_files the demand is SUMO's own; drop density/demand "
                              "(or drop route_files to let the env generate the demand)")
