@@ -34,14 +34,35 @@ from microtraffic.envs import make
 from microtraffic.nets import mlp_actor_critic
 
 
-def _run(backend: str, seed: int, frames: int, target: float | None) -> tuple[float, Any]:
+def _run(backend: str, seed: int, frames: int, target: float | None) -> tuple[float, float, Any]:
+    """(wall seconds of ``train()``, seconds from its start to the first update, the result)."""
     env_factory = functools.partial(make, "gym", id="CartPole-v1", num_envs=8)
     config = A3CConfig(num_workers=2, n_steps=5, lr=1e-3, total_frames=frames, seed=seed,
                        backend=backend, target_return=target, checkpoint_interval=None)
     trainer = A3C(env_factory, mlp_actor_critic, config, progress=False, logger=None)
-    start = time.perf_counter()
+    start, clock = time.perf_counter(), time.monotonic()
     result = trainer.train()
-    return time.perf_counter() - start, result
+    # worker_spans are time.monotonic() stamps of each worker's first and last update
+    first = min(span[0] for span in result.worker_spans.values())
+    return time.perf_counter() - start, first - clock, result
+
+
+def _run_main_job(backend: str, seconds: float) -> Any:
+    """The main job's recipe (roundabout, 16 lanes x 10 steps per segment) for ``seconds``."""
+    from microtraffic import recipes
+
+    recipe = recipes.load_recipe("roundabout")
+    config = A3CConfig(**recipe["a3c"], max_seconds=seconds, backend=backend,
+                       checkpoint_interval=None)
+    trainer = A3C(recipes.env_factory(recipe), recipes.nets_factory(recipe), config,
+                  progress=False, logger=None)
+    return trainer.train()
+
+
+def _steady_fps(result: Any) -> float:
+    """Frames per second between the first update of any worker and the last of any."""
+    spans = result.worker_spans.values()
+    return result.frames / (max(s[1] for s in spans) - min(s[0] for s in spans))
 
 
 def _push_cost(pushes: int = 200) -> tuple[float, int]:
@@ -49,7 +70,7 @@ def _push_cost(pushes: int = 200) -> tuple[float, int]:
     import ray
 
     from microtraffic import recipes
-    from microtraffic.a3c.ray_backend import _remote_classes
+    from microtraffic.a3c.ray_backend import _remote_classes, pack_grads
     from microtraffic.a3c.sync import ActorCritic, as_learner_nets
 
     recipe = recipes.load_recipe("roundabout")
@@ -69,12 +90,14 @@ def _push_cost(pushes: int = 200) -> tuple[float, int]:
     try:
         server_cls, _ = _remote_classes()
         server = server_cls.remote(env_factory, nets_factory, config, state)
-        grads = {k: [torch.randn_like(p) * 1e-3 for p in n.parameters()]
-                 for k, n in nets.items()}
-        ray.get(server.push.remote(grads))
+        for n in nets.values():
+            for p in n.parameters():
+                p.grad = torch.randn_like(p) * 1e-3
+        grads = {k: pack_grads(list(n.parameters())) for k, n in nets.items()}
+        ray.get(server.push.remote(grads, 0))
         start = time.perf_counter()
         for _ in range(pushes):
-            ray.get(server.push.remote(grads))
+            ray.get(server.push.remote(grads, 0))
         return (time.perf_counter() - start) / pushes, n_params
     finally:
         ray.shutdown()
@@ -113,6 +136,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40_000, help="budget of the fps runs")
     parser.add_argument("--solve-frames", type=int, default=400_000,
                         help="budget of the time-to-solve runs")
+    parser.add_argument("--main-job-seconds", type=float, default=60.0,
+                        help="seconds of the main job's recipe per backend (0: skip)")
     parser.add_argument("--simulate", action="store_true",
                         help="only the parameter-server model (measures the push cost first)")
     parser.add_argument("--segment-ms", type=float, default=67.0,
@@ -132,24 +157,44 @@ def main() -> None:
             st, rate, busy = simulate_staleness(w, args.segment_ms / 1e3, per_push)
             print(f" {w:7d} | {st:24.1f} | {rate:8,.0f} | {busy:10.0%}")
         return
-    fps: dict[str, list[float]] = {"local": [], "ray": []}
-    solve: dict[str, list[float]] = {"local": [], "ray": []}
+    rows: dict[str, dict[str, list[float]]] = {
+        b: {"fps": [], "steady": [], "startup": [], "solve": [], "learn": []}
+        for b in ("local", "ray")}
     for seed in args.seeds:
         for backend in ("local", "ray"):  # side by side, alternating
-            seconds, result = _run(backend, seed, args.frames, None)
-            fps[backend].append(result.frames / seconds)
-            seconds, result = _run(backend, seed, args.solve_frames, 475.0)
+            row = rows[backend]
+            seconds, startup, result = _run(backend, seed, args.frames, None)
+            row["fps"].append(result.frames / seconds)
+            row["steady"].append(_steady_fps(result))
+            row["startup"].append(startup)
+            seconds, startup, result = _run(backend, seed, args.solve_frames, 475.0)
             solved = result.solved_at
-            solve[backend].append(solved[1] if solved else float("inf"))
-            print(f"seed {seed} {backend:5s}: {fps[backend][-1]:8,.0f} frames/s (incl. start-up "
-                  f"over {args.frames:,} frames); solved "
-                  + (f"at {solved[0]:,} frames, {solved[1]:.1f} s" if solved else "not"))
-    med = {b: statistics.median(v) for b, v in fps.items()}
-    print(f"median frames/s: local {med['local']:,.0f}, ray {med['ray']:,.0f}; "
-          f"ratio ray/local {med['ray'] / med['local']:.2f} (goal >= 0.8)")
-    ms = {b: statistics.median(v) for b, v in solve.items()}
-    print(f"median time to solve: local {ms['local']:.1f} s, ray {ms['ray']:.1f} s; ratio "
-          f"local/ray {ms['local'] / ms['ray']:.2f} (goal >= 0.8)")
+            row["solve"].append(solved[1] if solved else float("inf"))
+            row["learn"].append(solved[1] - startup if solved else float("inf"))
+            print(f"seed {seed} {backend:5s}: {row['fps'][-1]:6,.0f} frames/s over "
+                  f"{args.frames:,} frames incl. start-up, {row['steady'][-1]:6,.0f} after it "
+                  f"(start-up {row['startup'][-1]:.1f} s); solved "
+                  + (f"at {solved[0]:,} frames, {solved[1]:.1f} s after train() and "
+                     f"{row['learn'][-1]:.1f} s after the first update" if solved else "not"))
+    med = {b: {k: statistics.median(v) for k, v in row.items()} for b, row in rows.items()}
+    loc, ray = med["local"], med["ray"]
+    print("medians over seeds        |    local |      ray | ray/local (goal >= 0.8)")
+    print(f"frames/s after start-up   | {loc['steady']:8,.0f} | {ray['steady']:8,.0f} | "
+          f"{ray['steady'] / loc['steady']:.2f}")
+    print(f"time to solve after it    | {loc['learn']:7.1f}s | {ray['learn']:7.1f}s | "
+          f"{loc['learn'] / ray['learn']:.2f}")
+    print(f"start-up (train() to the first update) | {loc['startup']:.1f} s | "
+          f"{ray['startup']:.1f} s |")
+    print(f"frames/s incl. start-up   | {loc['fps']:8,.0f} | {ray['fps']:8,.0f} | "
+          f"{ray['fps'] / loc['fps']:.2f}")
+    print(f"time to solve incl. it    | {loc['solve']:7.1f}s | {ray['solve']:7.1f}s | "
+          f"{loc['solve'] / ray['solve']:.2f}")
+    if args.main_job_seconds > 0:
+        steady = {b: _steady_fps(_run_main_job(b, args.main_job_seconds))
+                  for b in ("local", "ray")}
+        print(f"main job (roundabout recipe, {args.main_job_seconds:.0f} s each), frames/s "
+              f"after start-up: local {steady['local']:,.0f}, ray {steady['ray']:,.0f}; "
+              f"ratio {steady['ray'] / steady['local']:.2f} (goal >= 0.8)")
     per_push, n_params = _push_cost()
     print(f"parameter server, roundabout nets ({n_params:,} parameters, "
           f"{n_params * 4 / 1024:.0f} KiB each way): {per_push * 1e3:.2f} ms per push round "

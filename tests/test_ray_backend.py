@@ -165,3 +165,64 @@ def test_bad_ray_options_are_refused():
         A3CConfig(total_frames=1, ray_address="x:1").validate()
     with pytest.raises(SystemExit):
         main(["train", "gym", "--backend", "spark"])
+
+
+def test_weights_and_gradients_travel_as_flat_buffers_and_come_back_exact():
+    from microtraffic.a3c.ray_backend import FlatTensors, _leaves, pack_grads, unpack_grads
+
+    def net():
+        return torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4),
+                                   torch.nn.Linear(4, 2))
+
+    torch.manual_seed(0)
+    source, target = net(), net()
+    source(torch.randn(5, 3))  # moves the batch-norm statistics and its long step counter
+    packed = FlatTensors(_leaves(source)).pack()
+    assert len(packed) == 2  # one buffer per dtype (float32, int64)
+    FlatTensors(_leaves(target)).unpack_into(packed)
+    for name, value in source.state_dict().items():
+        assert torch.equal(target.state_dict()[name], value), name
+
+    params = list(source.parameters())
+    source[2](torch.randn(5, 4)).sum().backward()  # the first layers get no gradient
+    flat, present = pack_grads(params)
+    assert present == (False, False, False, False, True, True)
+    grads = unpack_grads((flat, present), params)
+    assert [g is None for g in grads] == [not p for p in present]
+    assert all(torch.equal(g, p.grad) for g, p in zip(grads, params) if g is not None)
+    with pytest.raises(ValueError, match="gradients for 6 parameters, the net has 4"):
+        unpack_grads((flat, present), params[:4])
+
+
+def test_frames_travel_with_the_push_in_one_round_trip(monkeypatch):
+    from types import SimpleNamespace
+
+    from microtraffic.a3c import ray_backend
+
+    calls: list[str] = []
+    state = {"frames": 100}
+
+    def push(grads, frames):
+        calls.append("push")
+        state["frames"] += frames
+        return {}, state["frames"], False
+
+    def add_frames(n):
+        calls.append("add_frames")
+        state["frames"] += n
+        return state["frames"], bool(n)
+
+    server = SimpleNamespace(push=SimpleNamespace(remote=push),
+                             add_frames=SimpleNamespace(remote=add_frames),
+                             weights=SimpleNamespace(remote=dict))
+    monkeypatch.setattr(ray_backend, "_ray", lambda: SimpleNamespace(get=lambda ref: ref))
+    link = ray_backend.ParameterServerLink(server, queue=None)
+    link.attach({})  # asks for the weights and the (resumed) frame total once
+    calls.clear()
+    assert link.count_frames(40) == 140  # counted here until the push carries it
+    link.push([])
+    assert calls == ["push"] and state["frames"] == 140
+    # a worker that does not push (Delayed A3C) still reports, every FRAME_SYNC seconds
+    monkeypatch.setattr(ray_backend, "FRAME_SYNC", 0.0)
+    assert link.count_frames(10) == 150
+    assert calls == ["push", "add_frames"] and link.stopping()

@@ -48,12 +48,83 @@ __all__ = ["ParameterServer", "ParameterServerLink", "RayBackend", "RayWorker", 
 WORKER_RESTARTS = 3  # times Ray restarts a worker actor that died
 SERVER_POLL = 30.0  # s between notes while a parameter-server call is unanswered
 SERVER_PATIENCE = 600.0  # s of silence after which the server counts as gone
+FRAME_SYNC = 0.5  # s at most between a worker's frame reports when it does not push
+
+PackedGrads = tuple[torch.Tensor, tuple[bool, ...]]
+
+
+class FlatTensors:
+    """A module's tensors moved as one contiguous buffer per dtype.
+
+    Pickling a tensordict or a list of small tensors costs Ray milliseconds per push (the
+    tensors' metadata, not their bytes); one flat tensor per dtype costs a tenth of that.
+    ``pack`` reads the tensors into the buffers, ``unpack_into`` writes buffers back in place.
+    """
+
+    def __init__(self, tensors: list[torch.Tensor]) -> None:
+        self.tensors = tensors
+        self.dtypes = sorted({t.dtype for t in tensors}, key=str)
+
+    def pack(self) -> list[torch.Tensor]:
+        return [_flat([t for t in self.tensors if t.dtype == d]) for d in self.dtypes]
+
+    def unpack_into(self, packed: list[torch.Tensor]) -> None:
+        for dtype, flat in zip(self.dtypes, packed, strict=True):
+            like = [t for t in self.tensors if t.dtype == dtype]
+            for t, part in zip(like, _split(flat, like), strict=True):
+                t.copy_(part)
+
+
+def _leaves(module: torch.nn.Module) -> list[torch.Tensor]:
+    """The module's parameters and buffers, in the order ``TensorDict.from_module`` gives."""
+    return list(TensorDict.from_module(module).data.values(True, True))
+
+
+def _flat(tensors: list[torch.Tensor]) -> torch.Tensor:
+    return torch.cat([t.detach().reshape(-1) for t in tensors]) if tensors else torch.empty(0)
+
+
+def _split(flat: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
+    parts = torch.split(flat, [t.numel() for t in like])
+    return [part.view_as(t).to(t.dtype) for part, t in zip(parts, like, strict=True)]
+
+
+def pack_grads(params: list[torch.nn.Parameter]) -> PackedGrads:
+    """The parameters' gradients as one tensor, and which of them had one."""
+    present = tuple(p.grad is not None for p in params)
+    return _flat([p.grad for p in params if p.grad is not None]), present
+
+
+def unpack_grads(packed: PackedGrads,
+                 params: list[torch.nn.Parameter]) -> list[torch.Tensor | None]:
+    """:func:`pack_grads` undone: one gradient (or ``None``) per parameter."""
+    flat, present = packed
+    if len(present) != len(params):
+        raise ValueError(f"gradients for {len(present)} parameters, the net has {len(params)}")
+    with_grad = [p for p, has in zip(params, present, strict=True) if has]
+    grads = iter(_split(flat, with_grad))
+    return [next(grads) if has else None for has in present]
 
 
 def ray_available() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("ray") is not None
+
+
+@contextlib.contextmanager
+def _environ(**values: str) -> Iterator[None]:
+    """``os.environ`` with ``values`` set, restored afterwards."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _ray() -> Any:
@@ -76,8 +147,11 @@ class _ServerState:
         finally:
             env.close()
         self.nets = {k: ActorCritic(a, c) for k, (a, c) in nets.items()}
+        # one process owns these statistics, so the multi-tensor kernels are safe (and
+        # faster than the per-tensor ones shared memory needs)
+        kwargs = {"foreach": True, **config.optimizer_kwargs}
         self.optimizers = {k: make_shared_optimizer(config.optimizer, net.parameters(),
-                                                    config.lr, **config.optimizer_kwargs)
+                                                    config.lr, **kwargs)
                            for k, net in self.nets.items()}
         for k, net in self.nets.items():
             net.load_state_dict(state["nets"][k])
@@ -85,19 +159,23 @@ class _ServerState:
         self.frames, self.updates = int(state["frames"]), int(state["updates"])
         self.stop = False
         self.starts: dict[int, int] = {}
+        self._packed_weights = {k: FlatTensors(_leaves(net)) for k, net in self.nets.items()}
 
-    def weights(self) -> dict[str, TensorDict]:
-        return {k: TensorDict.from_module(net).data.clone() for k, net in self.nets.items()}
-
-    def push(self, grads: dict[str, list[torch.Tensor | None]]) -> tuple[dict[str, TensorDict],
-                                                                        bool]:
-        """One optimiser step per group with the worker's gradients; the new weights back."""
-        for k, group_grads in grads.items():
-            for p, g in zip(self.nets[k].parameters(), group_grads, strict=True):
+    def push(self, grads: dict[str, PackedGrads],
+             frames: int) -> tuple[dict[str, list[torch.Tensor]], int, bool]:
+        """One optimiser step per group with the worker's gradients, and its frames counted;
+        the new weights, the frame total and whether to stop, back in the same reply."""
+        for k, packed in grads.items():
+            params = list(self.nets[k].parameters())
+            for p, g in zip(params, unpack_grads(packed, params), strict=True):
                 p.grad = g
             self.optimizers[k].step()
         self.updates += 1
-        return {k: TensorDict.from_module(self.nets[k]).data.clone() for k in grads}, self.stop
+        self.frames += frames
+        return {k: self._packed_weights[k].pack() for k in grads}, self.frames, self.stop
+
+    def weights(self) -> dict[str, list[torch.Tensor]]:
+        return {k: flat.pack() for k, flat in self._packed_weights.items()}
 
     def add_frames(self, n: int) -> tuple[int, bool]:
         self.frames += n
@@ -128,28 +206,40 @@ class ParameterServerLink:
 
     def __init__(self, server: Any, queue: Any) -> None:
         self.server, self.queue = server, queue
-        self._weights: dict[str, TensorDict] = {}
-        self._targets: dict[str, TensorDict] = {}
+        self._weights: dict[str, list[torch.Tensor]] = {}
+        self._targets: dict[str, FlatTensors] = {}
         self._stop = False
-        self._last_poll = time.monotonic()
+        self._frames = 0  # the run's total at the last reply
+        self._unsent = 0  # frames collected here since then
+        self._last_reply = time.monotonic()
 
     def attach(self, learners: dict[str, _Learner]) -> None:
         ray = _ray()
-        self._targets = {k: TensorDict.from_module(lr.local).data for k, lr in learners.items()}
+        self._targets = {k: FlatTensors(_leaves(lr.local)) for k, lr in learners.items()}
         self._weights = ray.get(self.server.weights.remote())
+        self._frames, self._stop = ray.get(self.server.add_frames.remote(0))  # a resumed total
 
     def pull(self, learner: _Learner) -> None:
-        self._targets[learner.name].update_(self._weights[learner.name])
+        self._targets[learner.name].unpack_into(self._weights[learner.name])
 
     def push(self, ready: list[_Learner]) -> None:
         ray = _ray()
-        grads = {lr.name: [p.grad for p in lr.params] for lr in ready}
-        weights, self._stop = ray.get(self.server.push.remote(grads))
+        grads = {lr.name: pack_grads(lr.params) for lr in ready}
+        weights, self._frames, self._stop = ray.get(self.server.push.remote(grads, self._unsent))
+        self._unsent = 0
+        self._last_reply = time.monotonic()
         self._weights.update(weights)
 
     def count_frames(self, n: int) -> int:
-        total, self._stop = _ray().get(self.server.add_frames.remote(n))
-        return int(total)
+        """The frames travel with the next push (one round trip per segment, not two); the
+        server is asked on its own only when no push has gone for ``FRAME_SYNC`` s (Delayed
+        A3C), so the budget and the stop flag are never older than that."""
+        self._unsent += n
+        if time.monotonic() - self._last_reply >= FRAME_SYNC:
+            self._frames, self._stop = _ray().get(self.server.add_frames.remote(self._unsent))
+            self._unsent = 0
+            self._last_reply = time.monotonic()
+        return self._frames + self._unsent
 
     def send(self, message: Message) -> None:
         self.queue.put(message)
@@ -215,12 +305,16 @@ class RayBackend:
             address = self.config.ray_address
             # the factories' modules must import on the workers: this process's path travels
             # with the job (on other machines, install the packages there or use py_modules)
-            runtime_env = {"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}}
+            path = os.pathsep.join(p for p in sys.path if p)
             if address is None:
-                ray.init(include_dashboard=False, log_to_driver=False,
-                         num_cpus=max(self.config.num_workers, 1), runtime_env=runtime_env)
+                # a cluster of our own inherits the path from this process, so its pre-started
+                # worker processes serve the actors (a runtime_env would start new ones)
+                with _environ(PYTHONPATH=path):
+                    ray.init(include_dashboard=False, log_to_driver=False,
+                             num_cpus=max(self.config.num_workers, 1))
             else:
-                ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+                ray.init(address=address, log_to_driver=False,
+                         runtime_env={"env_vars": {"PYTHONPATH": path}})
             self._started_ray = True
         server_cls, worker_cls = _remote_classes()
         t = self.trainer
