@@ -2,8 +2,11 @@
 
 CartPole-v1 (8 lanes per worker, n_steps 5, 2 workers: the README's composition), seeds as
 given: frames per second over a fixed frame budget, and time and frames to solve (mean return
-of the last 20 training episodes >= 475) with each backend, side by side; then the ratio Ray /
-local (the goal: >= 0.8). Also the parameter server's cost per push at the roundabout net's
+of the last 20 training episodes >= 475) with each backend, side by side; start-up (``train()``
+to the first update) is reported apart from the steady state (frames between the first and the
+last update of any worker), and both are given with start-up included. Then the main job's
+recipe for ``--main-job-seconds`` on each backend (steady-state frames/s). The goal for each
+ratio Ray / local: >= 0.8. Also the parameter server's cost per push at the roundabout net's
 size (a push sends the gradients and gets the weights back), which bounds how many workers
 one server can feed (docs/distributed.md).
 
@@ -13,8 +16,23 @@ a worker's pull and its own push) and the pushes per second, against the worker 
 segment time and the measured cost per push.
 
 Usage: ``python benchmarks/ray_overhead.py [--seeds 0 1 2] [--frames 40000]
-[--solve-frames 400000] [--simulate] [--segment-ms 67]``. Not a timed test: it prints what it
-measured and the machine.
+[--solve-frames 400000] [--main-job-seconds 60] [--simulate] [--segment-ms 67]``. Not a timed
+test: it prints what it measured and the machine.
+
+Measured on a 2-core x86-64 Linux machine, idle, torch 2.13 CPU (medians of seeds 0-2):
+
+| | before | after |
+|---|---:|---:|
+| CartPole frames/s, Ray / local, start-up included | 0.32 | 0.40 |
+| CartPole time to solve, local / Ray, start-up included | 0.39 | 0.42 |
+| CartPole frames/s after start-up, Ray / local | - | 0.50 |
+| main job frames/s after start-up, Ray / local (two runs) | - | 0.73, 0.92 |
+| push round trip, roundabout nets | 9.36 ms | 3.49 ms |
+
+Per component, CartPole, one Ray worker's segment (about 20 ms; a local worker's: about 9 ms):
+the push round trip went from about 10 ms (plus 2.7 ms for the separate frame count) to about
+5.7 ms, of which the server's work (unpack, Adam step, pack) is 1.2 ms and Ray's bare actor
+call about 2.5 ms; the server process takes about a third of one of the two cores.
 """
 
 from __future__ import annotations
