@@ -24,9 +24,11 @@ TRUCK_PARAMS = VehicleParams(
 TRUCK = Typology(
     name="truck",
     params=TRUCK_PARAMS,
-    actions=(-1.5, 0.0, 0.6),
+    actions=(-1.5, 0.0, 1.0),
     colour=(230, 140, 30),
 )
-"""Brake / keep / accelerate at -1.5, 0 and +0.6 m/s^2 (within the limits above), drawn orange."""
+"""Brake / keep / accelerate at -1.5, 0 and +1.0 m/s^2 (within the limits above: from rest to
+its 7 m/s cruise in 7 s, a rigid truck's start; at +0.6 a truck needed so long to clear a
+junction that minor-road trucks waited out their time limit), drawn orange."""
 
 __all__ = ["TRUCK", "TRUCK_PARAMS"]
