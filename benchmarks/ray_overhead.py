@@ -26,7 +26,7 @@ Measured on a 2-core x86-64 Linux machine, idle, torch 2.13 CPU (medians of seed
 | CartPole frames/s, Ray / local, start-up included | 0.32 | 0.40 |
 | CartPole time to solve, local / Ray, start-up included | 0.39 | 0.42 |
 | CartPole frames/s after start-up, Ray / local | - | 0.50 |
-| main job frames/s after start-up, Ray / local (two runs) | - | 0.73, 0.92 |
+| main job (16 lanes) frames/s after start-up, Ray / local (two runs) | - | 0.73, 0.92 |
 | push round trip, roundabout nets | 9.36 ms | 3.49 ms |
 
 Per component, CartPole, one Ray worker's segment (about 20 ms; a local worker's: about 9 ms):
@@ -66,7 +66,7 @@ def _run(backend: str, seed: int, frames: int, target: float | None) -> tuple[fl
 
 
 def _run_main_job(backend: str, seconds: float) -> Any:
-    """The main job's recipe (roundabout, 16 lanes x 10 steps per segment) for ``seconds``."""
+    """The main job's recipe (roundabout, its lanes x 10 steps per segment) for ``seconds``."""
     from microtraffic import recipes
 
     recipe = recipes.load_recipe("roundabout")
@@ -159,7 +159,7 @@ def main() -> None:
     parser.add_argument("--simulate", action="store_true",
                         help="only the parameter-server model (measures the push cost first)")
     parser.add_argument("--segment-ms", type=float, default=67.0,
-                        help="a worker's segment time in the model (main job: 16 lanes x 10 "
+                        help="a worker's segment time in the model (main job at 16 lanes x 10 "
                              "steps at about 2,400 lane-steps/s)")
     args = parser.parse_args()
     load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""

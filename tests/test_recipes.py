@@ -13,7 +13,7 @@ def test_the_shipped_roundabout_recipe_is_the_main_job():
     assert "roundabout" in recipes.available_recipes()
     r = recipes.load_recipe("roundabout")
     assert r["env"]["name"] == "roundabout"
-    assert r["env"]["kwargs"] == {"num_envs": 16, "typologies": {"car": 8}, "dt": 0.4,
+    assert r["env"]["kwargs"] == {"num_envs": 64, "typologies": {"car": 8}, "dt": 0.4,
                                   "max_vehicle_steps": 150, "danger_time": 4.0}
     assert r["env"]["transforms"] == [["style", {}]]
     assert r["a3c"] == {"num_workers": 2, "n_steps": 10, "gamma": 0.98, "seed": 0}
