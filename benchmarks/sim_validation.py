@@ -15,6 +15,8 @@ Prints tables and writes plots (PNG) to ``--out`` (default ``runs/sim_validation
    gap-acceptance formulas of Harders and Siegloch with the drivers' critical gap and follow-up
    time.
 5. **Time-step robustness**: the baseline figures at ``dt`` 0.1, 0.2 and 0.4 s.
+6. **The T-junction's stem** (heavy-vehicles plugin): its capacity per car/truck mix with the
+   stem saturated, and HCM 2010's mean control delay at the stem's design demand.
 
 Capacity runs use the continuous IDM (the background drivers), many slots (so that the slot
 pool never binds), long arms and a 3 m/s entry speed (so that arrivals can feed a queue faster
@@ -22,7 +24,7 @@ than the entry discharges it: with 40 m arms and the default 5 m/s, an entry's a
 at about 750 veh/h), a saturated entry (``demand=inf``) and Poisson streams elsewhere.
 
 Usage: ``python benchmarks/sim_validation.py [--quick] [--out DIR] [--only NAME ...]``
-(``NAME`` in ``baseline ring roundabout intersection dt``).
+(``NAME`` in ``baseline ring roundabout intersection dt stem``).
 """
 
 from __future__ import annotations
@@ -522,8 +524,67 @@ def dt_robustness(out: Path, quick: bool) -> str:
                    "mean speed m/s"], rows) + "\n" + "\n".join(verdict)
 
 
+# ------------------------------------------------------------- 6. the T-junction's stem
+HCM_PERIOD = 0.25  # h: HCM 2010's analysis period T in the control-delay formula
+
+
+def hcm_control_delay(capacity: float, demand: float, period: float = HCM_PERIOD) -> float:
+    """HCM 2010's mean control delay (s/veh) of a two-way-stop-controlled approach:
+    ``3600/c + 900 T [(x - 1) + sqrt((x - 1)^2 + (3600/c) x / (450 T))] + 5``, ``x = v/c``."""
+    x = demand / capacity
+    return (SECONDS_PER_HOUR / capacity + 900 * period
+            * ((x - 1) + math.sqrt((x - 1) ** 2 + SECONDS_PER_HOUR / capacity * x
+                                   / (450 * period))) + 5)
+
+
+def stem_capacity(out: Path, quick: bool) -> str:
+    """The heavy-vehicles plugin's T-junction: its stem saturated, the major arms at their
+    design demand, per car/truck mix; the stem's capacity, the design demand's degree of
+    saturation and HCM 2010's mean control delay there. A mean delay near half the time limit
+    means that a share of the stem's vehicles time out without any starvation."""
+    from microtraffic import plugins
+
+    if "t_junction" not in plugins.names(plugins.ENVS):
+        return "T-junction stem: skipped (the heavy-vehicles plugin is not installed)"
+    from microtraffic_heavy_vehicles.layout import MAJOR_DEMAND, STEM_DEMAND
+
+    from microtraffic.agents import IDMPolicy
+    from microtraffic.envs import make
+
+    seconds, warmup, envs, dt = (600.0, 60.0, 32, 0.4) if not quick else (300.0, 60.0, 16, 0.4)
+    rows = []
+    for mix in _mixes():
+        slots = {g: n * 3 // 2 for g, n in mix.items()}  # enough slots to keep the queue fed
+        env = make("t_junction", num_envs=envs, typologies=slots, seed=0, dt=dt,
+                   max_vehicle_steps=10**9, demand=(MAJOR_DEMAND, math.inf, MAJOR_DEMAND))
+        policy, w = IDMPolicy(env), env.world
+        stem = torch.tensor([r[0] == "in1" for r in w.net.route_lanes])
+        arrived = crashed = 0
+        td = env.reset()
+        with torch.no_grad():
+            for step in range(round((warmup + seconds) / dt)):
+                td = policy(td)
+                nxt, td = env.step_and_maybe_reset(td)
+                if step < round(warmup / dt):
+                    continue
+                for g in env.groups:
+                    on_stem = stem[w.route[:, env.group_slices[g]]]
+                    arrived += int((nxt["next", g, "info", "arrived"][..., 0] & on_stem).sum())
+                    crashed += int(nxt["next", g, "info", "crashed"].sum())
+        capacity = arrived * SECONDS_PER_HOUR / (envs * seconds)
+        delay = hcm_control_delay(capacity, STEM_DEMAND) if capacity > STEM_DEMAND else math.inf
+        rows.append(["+".join(f"{n} {g}" for g, n in mix.items()), capacity,
+                     STEM_DEMAND / max(capacity, 1e-9), delay, crashed])
+    return _table(f"T-junction stem saturated, major arms at {MAJOR_DEMAND:.0f} veh/h each, "
+                  f"{envs} worlds x {seconds:.0f} s: capacity, and at the stem's design demand "
+                  f"({STEM_DEMAND:.0f} veh/h) the degree of saturation and HCM 2010's mean "
+                  f"control delay (T = {HCM_PERIOD} h)",
+                  ["mix (as in the baseline table)", "stem capacity veh/h", "x at design demand",
+                   "HCM control delay s", "crashes"], rows)
+
+
 SECTIONS = {"baseline": baseline, "ring": ring, "roundabout": roundabout_capacity,
-            "intersection": minor_capacity, "dt": dt_robustness}
+            "intersection": minor_capacity, "dt": dt_robustness, "stem": stem_capacity}
 
 
 def main() -> None:
