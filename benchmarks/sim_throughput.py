@@ -69,6 +69,29 @@ one training worker         55     268    832    5,348
 ratio (target 0.7)          0.48   0.81   0.78   0.57
 ==========================  =====  =====  =====  =====
 
+The same rows on the idle machine (load average 0.5; ``--quick --no-peers --threads 1``), the
+second run after the critic's values were computed without ``torch.vmap`` (the loss's value
+estimator with ``deactivate_vmap=True``: loss + backward of one 64-lane segment 20.8 -> 17.7
+ms, of a 16-lane one 6.7 -> 6.4 ms, measured alone):
+
+==========================  =====  =====  =====  ======
+lanes                       1      4      16     64
+==========================  =====  =====  =====  ======
+env step alone, lane-st/s   381    1,479  5,580  16,113
+one training worker         216    921    3,081  7,321
+ratio (target 0.7)          0.57   0.62   0.55   0.45
+second run: env step        414    1,559  5,637  17,652
+second run: training worker 246    900    3,156  6,815
+second run: ratio           0.59   0.58   0.56   0.39
+==========================  =====  =====  =====  ======
+
+A step costs 2.4-2.9 ms at 1-16 lanes and 3.6-4.0 ms at 64: the price is per call, so the
+main job's recipe runs 64 lanes per worker. Short rows vary by about 10 % between runs, more
+than the loss change moves them. Where one training worker's time goes at 64 lanes (cProfile
+of the loop, 8 s, before the change): the collector's rollout 74 % (the env step 52 %, the
+policy and the collector's own work 23 %), the loss and backward 20 % (TorchRL's value
+estimator 9 % of the loop, 6 % under ``torch.vmap``), the push and the weight copy the rest.
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.
