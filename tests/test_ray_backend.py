@@ -222,7 +222,10 @@ def test_frames_travel_with_the_push_in_one_round_trip(monkeypatch):
     assert link.count_frames(40) == 140  # counted here until the push carries it
     link.push([])
     assert calls == ["push"] and state["frames"] == 140
-    # a worker that does not push (Delayed A3C) still reports, every FRAME_SYNC seconds
+    # a segment, however long, that ends in a push costs no second call ...
     monkeypatch.setattr(ray_backend, "FRAME_SYNC", 0.0)
     assert link.count_frames(10) == 150
-    assert calls == ["push", "add_frames"] and link.stopping()
+    assert calls == ["push"]
+    # ... but a worker that does not push (Delayed A3C) still reports, every FRAME_SYNC s
+    assert link.count_frames(10) == 160
+    assert calls == ["push", "add_frames"] and state["frames"] == 160 and link.stopping()

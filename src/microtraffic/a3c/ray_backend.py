@@ -62,16 +62,15 @@ class FlatTensors:
     """
 
     def __init__(self, tensors: list[torch.Tensor]) -> None:
-        self.tensors = tensors
-        self.dtypes = sorted({t.dtype for t in tensors}, key=str)
+        dtypes = sorted({t.dtype for t in tensors}, key=str)
+        self.groups = [[t for t in tensors if t.dtype == d] for d in dtypes]
 
     def pack(self) -> list[torch.Tensor]:
-        return [_flat([t for t in self.tensors if t.dtype == d]) for d in self.dtypes]
+        return [_flat(group) for group in self.groups]
 
     def unpack_into(self, packed: list[torch.Tensor]) -> None:
-        for dtype, flat in zip(self.dtypes, packed, strict=True):
-            like = [t for t in self.tensors if t.dtype == dtype]
-            for t, part in zip(like, _split(flat, like), strict=True):
+        for group, flat in zip(self.groups, packed, strict=True):
+            for t, part in zip(group, _split(flat, group), strict=True):
                 t.copy_(part)
 
 
@@ -212,6 +211,7 @@ class ParameterServerLink:
         self._frames = 0  # the run's total at the last reply
         self._unsent = 0  # frames collected here since then
         self._last_reply = time.monotonic()
+        self._pushed = True  # since the last frame count
 
     def attach(self, learners: dict[str, _Learner]) -> None:
         ray = _ray()
@@ -228,14 +228,17 @@ class ParameterServerLink:
         weights, self._frames, self._stop = ray.get(self.server.push.remote(grads, self._unsent))
         self._unsent = 0
         self._last_reply = time.monotonic()
+        self._pushed = True
         self._weights.update(weights)
 
     def count_frames(self, n: int) -> int:
         """The frames travel with the next push (one round trip per segment, not two); the
-        server is asked on its own only when no push has gone for ``FRAME_SYNC`` s (Delayed
-        A3C), so the budget and the stop flag are never older than that."""
+        server is asked on its own only after a segment without a push, at most every
+        ``FRAME_SYNC`` s (Delayed A3C), so the budget and the stop flag stay fresh there too."""
         self._unsent += n
-        if time.monotonic() - self._last_reply >= FRAME_SYNC:
+        idle = not self._pushed and time.monotonic() - self._last_reply >= FRAME_SYNC
+        self._pushed = False
+        if idle:
             self._frames, self._stop = _ray().get(self.server.add_frames.remote(self._unsent))
             self._unsent = 0
             self._last_reply = time.monotonic()
