@@ -30,7 +30,7 @@ install-test: venv
 # minutes), then a style sweep against the IDM baseline, written to $(DEMO)/report.
 demo: install
 	$(BIN)/microtraffic train --recipe roundabout --seconds $(DEMO_SECONDS) --out $(DEMO)
-	$(BIN)/microtraffic evaluate $(DEMO)/checkpoint.pt --steps 600 --num-envs 16 \
+	$(BIN)/microtraffic evaluate $(DEMO)/checkpoint.pt --steps 600 --num-envs 16 --env draw=False \
 		--sweep aggressiveness=0,0.25,0.5,0.75,1 --sweep target_speed=4.5,5.5,6.5,7.5,8.5
 
 # The pretrained model shipped as package data (src/microtraffic/pretrained/).

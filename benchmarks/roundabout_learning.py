@@ -1,16 +1,20 @@
 """Roundabout drivers trained from scratch on a fixed wall-clock budget, then a style sweep.
 
-Trains multi-agent A3C (features mode, parameter sharing, driving styles, 2 workers: the
-shipped ``roundabout`` recipe) on the built-in roundabout for ``--minutes`` (default 30),
-evaluates the learned drivers (the mode of the policy) and the IDM baseline on the same
-aggressiveness and target-speed sweeps, prints the table, and checks the targets of the issue
-that asked for it:
+Trains multi-agent A3C (features mode, parameter sharing, driving styles, 2 workers, layouts
+drawn from a distribution: the shipped ``roundabout`` recipe) for ``--minutes`` (default 30),
+evaluates the learned drivers (the mode of the policy) and the IDM baseline on the built-in
+roundabout with the same aggressiveness and target-speed sweeps (16 roundabouts x ``--steps``
+decisions per value), prints the table, and checks the driver-quality issue's targets:
 
-* positive-ending ratio >= 0.99 at every aggressiveness in [0, 1] (the paper: 0.985-1.0);
-* crash ratio <= 0.5 %;
-* mean speed increasing with aggressiveness and with target speed;
-* accepted entry gaps shrinking as aggressiveness grows;
-* learned throughput >= the IDM baseline's at an equal or lower crash ratio.
+* after the demo's budget (``--minutes 4``): positive-ending >= 0.995 and crashes <= 0.2 % at
+  every value of both sweeps;
+* after 30 minutes (the shipped model's budget): crashes <= 0.1 % at every value, throughput
+  at least IDM's;
+* either way: mean speed rising strictly with target speed and with aggressiveness, accepted
+  entry gaps shrinking with aggressiveness, calm drivers (aggressiveness 0) crashing no more
+  than aggressive ones (1).
+
+``benchmarks/layout_generalisation.py`` checks the roundabouts outside the training draw.
 
 Usage: ``python benchmarks/roundabout_learning.py [--minutes 30] [--out runs/bench-roundabout]``.
 Not a timed test: it prints what it measured and which targets were met or missed.
@@ -32,16 +36,9 @@ AGGR = [0.0, 0.25, 0.5, 0.75, 1.0]
 SPEEDS = [4.5, 5.5, 6.5, 7.5, 8.5]
 
 
-def _increasing(xs: list[float]) -> bool:
-    """Rank correlation with the sweep order is positive and the ends are ordered."""
-    n = len(xs)
-    ranks = sorted(range(n), key=lambda i: xs[i])
-    r = [0] * n
-    for pos, i in enumerate(ranks):
-        r[i] = pos
-    mean = (n - 1) / 2
-    cov = sum((i - mean) * (r[i] - mean) for i in range(n))
-    return cov > 0 and xs[-1] > xs[0]
+def _strictly(xs: list[float]) -> bool:
+    """Every step of the sweep rises."""
+    return all(b > a for a, b in zip(xs, xs[1:]))
 
 
 def main() -> None:
@@ -60,6 +57,7 @@ def main() -> None:
     report = args.out / "report"
     cli(["evaluate", str(args.out / "checkpoint.pt"), "--steps", str(args.steps),
          "--num-envs", "16", "--seed", str(args.seed + 1), "--report", str(report),
+         "--env", "draw=False",
          "--sweep", "aggressiveness=" + ",".join(map(str, AGGR)),
          "--sweep", "target_speed=" + ",".join(map(str, SPEEDS))])
 
@@ -73,24 +71,34 @@ def main() -> None:
     thr_l = sum(r["throughput_per_min"] for r in learned_a) / len(learned_a)
     thr_i = sum(r["throughput_per_min"] for r in idm_a) / len(idm_a)
     crash_i = max(r["crash_ratio"] for r in idm_a)
-    checks = [
-        ("positive-ending ratio >= 0.99 at every aggressiveness",
-         min(r["positive_ratio"] for r in learned_a) >= 0.99,
-         f"min {min(r['positive_ratio'] for r in learned_a):.3f}"),
-        ("crash ratio <= 0.5 %", crash <= 0.005, f"max {crash:.4f}"),
-        ("mean speed increases with aggressiveness",
-         _increasing([r["mean_speed"] for r in learned_a]),
+    learned = learned_a + learned_v
+    low = min(r["positive_ratio"] for r in learned)
+    calm, bold = learned_a[0]["crash_ratio"], learned_a[-1]["crash_ratio"]
+    checks = []
+    if args.minutes <= 4:
+        checks += [
+            ("positive-ending ratio >= 0.995 at every value", low >= 0.995, f"min {low:.4f}"),
+            ("crash ratio <= 0.2 % at every value", crash <= 0.002, f"max {crash:.4f}"),
+        ]
+    else:
+        checks += [
+            ("crash ratio <= 0.1 % at every value", crash <= 0.001, f"max {crash:.4f}"),
+            ("throughput >= IDM's", thr_l >= thr_i,
+             f"learned {thr_l:.2f} veh/min (crash {crash:.3f}) vs IDM {thr_i:.2f} "
+             f"(crash {crash_i:.3f})"),
+        ]
+    checks += [
+        ("mean speed rises strictly with aggressiveness",
+         _strictly([r["mean_speed"] for r in learned_a]),
          " -> ".join(f"{r['mean_speed']:.2f}" for r in learned_a)),
-        ("mean speed increases with target speed",
-         _increasing([r["mean_speed"] for r in learned_v]),
+        ("mean speed rises strictly with target speed",
+         _strictly([r["mean_speed"] for r in learned_v]),
          " -> ".join(f"{r['mean_speed']:.2f}" for r in learned_v)),
         ("accepted entry gap shrinks with aggressiveness",
-         _increasing([-r["mean_entry_gap"] for r in learned_a]),
+         _strictly([-r["mean_entry_gap"] for r in learned_a]),
          " -> ".join(f"{r['mean_entry_gap']:.2f}" for r in learned_a)),
-        ("throughput >= IDM's at an equal or lower crash ratio",
-         thr_l >= thr_i and crash <= crash_i,
-         f"learned {thr_l:.2f} veh/min (crash {crash:.3f}) vs IDM {thr_i:.2f} "
-         f"(crash {crash_i:.3f})"),
+        ("calm drivers crash no more than aggressive ones", calm <= bold,
+         f"{calm:.4f} at aggressiveness 0, {bold:.4f} at 1"),
     ]
     print("\ntargets:")
     for name, ok, detail in checks:

@@ -46,7 +46,8 @@ def test_evaluate_on_another_registered_env(tmp_path, capsys):
     report = tmp_path / "report"
     assert main(["evaluate", "--pretrained", "--env-name", "intersection", "--steps", "60",
                  "--sweep", "aggressiveness=0.5", "--report", str(report), "--no-gif"]) == 0
-    assert "intersection does not take the checkpoint's num_envs" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "intersection does not take the checkpoint's" in err and "num_envs" in err
     data = json.loads((report / "metrics.json").read_text())
     assert data["meta"]["env"] == "intersection"
     rows = data["sweeps"]["aggressiveness"]

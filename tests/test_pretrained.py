@@ -61,16 +61,16 @@ def test_pretrained_drivers_mostly_arrive():
     assert learned.arrived > idm.arrived, report
 
 
-# Measured on 8 roundabouts x 400 decisions, seeds 0-9 and 11-13 (the mode of the policy):
-# learned positive 0.987-1.000, crashes 0-1.3 % (0-6 of 446-462 ended), 444-462 arrived;
-# best constant action ("always accelerate") 0.824-0.889 positive with 11-18 % crashes,
-# "always keep" 0.770-0.832, "always brake" 0 (every car times out), uniform random 0.04
-# (seeds 11-13); IDM 1.000 positive, 0 crashes, 412-425 arrived. The smallest gap between the
-# learned and the best constant action: 0.107 (seed 4). Seed 11 here: 1.000, 0 crashes.
-POSITIVE = 0.97
+# Measured on 8 roundabouts x 400 decisions (the recipe's env: 8 layouts drawn with the seed),
+# seeds 0-5 and 11 (the mode of the policy): learned positive 0.990-1.000, crashes 0-0.98 %
+# (0-4 of 392-428 ended), 390-426 arrived; the best constant action 0.720-0.854 positive with
+# 15-28 % crashes; IDM 0.993-1.000 positive, 0 crashes, 281-311 arrived. The smallest gap
+# between the learned and the best constant action: 0.136 (seed 3). Seed 11 here: 0.995,
+# 0.47 % crashes (the model shipped before: 1.000, 0 crashes on the built-in layout).
+POSITIVE = 0.98
 MARGIN = 0.08
-MAX_CRASH = 0.02
-CRASH_OVER_IDM = 0.02
+MAX_CRASH = 0.015
+CRASH_OVER_IDM = 0.015
 
 
 def _parse_metrics(line: str) -> dict[str, float]:
@@ -97,7 +97,8 @@ def test_cli_evaluates_the_pretrained_model(capsys):
         env = recipes.env_factory({"env": spec})()
         env.set_seed(seed)
         policy = recipes.load_policy(data, env).module
-        return traffic_metrics(env, policy, steps)["car"].to_dict()
+        out = traffic_metrics(env, policy, steps)["car"].to_dict()
+        return {k: v for k, v in out.items() if not isinstance(v, list)}  # not printed
 
     expected = direct(seed)
     assert set(printed) == set(expected)
@@ -105,8 +106,8 @@ def test_cli_evaluates_the_pretrained_model(capsys):
     for key, value in expected.items():
         if isinstance(value, float) and math.isnan(value):
             assert math.isnan(printed[key]), key
-        else:  # printed with three decimals
-            assert math.isclose(printed[key], value, abs_tol=5e-4), (key, printed[key], value)
+        else:  # printed with three decimals (a half-way value rounds either way)
+            assert abs(printed[key] - value) <= 5e-4 + 1e-9, (key, printed[key], value)
     # the figures depend on the seed, so the match above is not a coincidence of seeds
     other = direct(seed + 1)
     assert (other["ended"], other["arrived"]) != (expected["ended"], expected["arrived"])

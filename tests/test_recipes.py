@@ -13,8 +13,11 @@ def test_the_shipped_roundabout_recipe_is_the_main_job():
     assert "roundabout" in recipes.available_recipes()
     r = recipes.load_recipe("roundabout")
     assert r["env"]["name"] == "roundabout"
-    assert r["env"]["kwargs"] == {"num_envs": 64, "typologies": {"car": 8}, "dt": 0.4,
-                                  "max_vehicle_steps": 150, "danger_time": 4.0}
+    assert r["env"]["kwargs"] == {
+        "num_envs": 64, "typologies": {"car": 8}, "dt": 0.4, "max_vehicle_steps": 150,
+        "danger_time": 4.0, "layouts": 16,
+        "draw": {"arms": [3, 5], "radius": [10.0, 25.0], "arm_length": [30.0, 60.0],
+                 "angle_jitter": 15.0, "demand": [720.0, 1440.0]}}
     assert r["env"]["transforms"] == [["style", {}]]
     assert r["a3c"] == {"num_workers": 2, "n_steps": 10, "gamma": 0.98, "seed": 0}
     assert r["budget"] == {"seconds": 240}
@@ -69,3 +72,17 @@ def test_bad_recipe_use_is_a_one_line_error(capsys):
     assert "sets the transforms" in capsys.readouterr().err
     assert main(["train"]) == 2
     assert "needs an env name or --recipe" in capsys.readouterr().err
+
+
+def test_an_override_that_names_one_layout_replaces_the_recipes_draw():
+    r = recipes.load_recipe("roundabout")
+    kw = r["env"]["kwargs"]
+    four = recipes.override_kwargs("roundabout", kw, {"arms": 4})
+    assert four["arms"] == 4 and "draw" not in four and "layouts" not in four
+    assert recipes.override_kwargs("roundabout", kw, {"num_envs": 2})["draw"] == kw["draw"]
+    narrower = recipes.override_kwargs("roundabout", kw, {"draw": {"arms": 4}, "radius": 20.0})
+    assert narrower["draw"] == {"arms": 4}  # a draw the user sets is theirs: the env refuses it
+    checkpoint = {"meta": {"env": r["env"], "nets": r["nets"]}}
+    spec = recipes.env_spec_of(checkpoint, radius=20.0, num_envs=1)
+    env = recipes.env_factory({"env": spec})()
+    assert env.base_env.world.net.num_parts == 1 and env.base_env.world.n_entries == 3

@@ -234,7 +234,7 @@ def test_standing_still_on_a_clear_road_is_an_event(net):
 def test_no_spawn_into_an_occupied_entry(net):
     w = make_world(net, n=8, envs=4, density=50.0)  # a spawn request at every entry, every step
     w.reset(torch.zeros(4, dtype=torch.bool))
-    entry0 = int(w.entry_routes[0, 0])
+    entry0 = int(w.entry_routes[0, 0, 0])  # env 0, entry 0, its first route
     w.active[:, 0] = True
     w.route[:, 0] = entry0
     w.s[:, 0], w.v[:, 0] = 10.0, 0.0  # a car standing 5.5 m into entry 0

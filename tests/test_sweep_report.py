@@ -108,6 +108,8 @@ def test_metrics_json_is_strict_and_labels_extrapolation(tmp_path):
     assert data["trained_ranges"] == {"aggressiveness": [0.0, 1.0]}
     assert "* outside the trained range" in (out / "summary.txt").read_text()
     assert (out / "sweep_aggressiveness.png").stat().st_size > 1000
+    assert rows[0]["pet_below_1_5s"] is None and rows[0]["pet_histogram"] == []  # no world
+    assert (out / "safety.png").stat().st_size > 1000
     plain = json.loads((write_report(tmp_path / "plain", _results(), group="car")
                         / "metrics.json").read_text())
     assert "extrapolated" not in plain["sweeps"]["aggressiveness"]["idm"][0]

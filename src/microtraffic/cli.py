@@ -181,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-idm", action="store_true",
                    help="skip the baseline drivers (IDM, or the env's own) in sweeps")
     e.add_argument("--no-gif", action="store_true", help="skip the episode GIF")
+    e.add_argument("--capacity", action="store_true",
+                   help="with --sweep: also the entry capacity against the circulating flow "
+                        "from a demand ramp, learned and IDM, beside HCM 2010's curve")
 
     sub.add_parser("plugins", help="list every installed plugin")
     return parser
@@ -217,7 +220,8 @@ def _recipe_from_flags(args: argparse.Namespace) -> dict[str, Any]:
         if value is not None:
             nets[key] = list(value) if dest == "hidden" else (
                 not value if dest == "independent_params" else value)
-    kwargs = base["env"]["kwargs"] | dict(args.env_kwargs) | dict(args.env_set)
+    kwargs = recipes.override_kwargs(base["env"]["name"], base["env"]["kwargs"],
+                                     dict(args.env_kwargs) | dict(args.env_set))
     recipe = {"env": {**base["env"], "kwargs": kwargs}, "nets": nets,
               "a3c": base["a3c"], "budget": base["budget"]}
     if args.recipe is not None:
@@ -339,6 +343,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     env = recipes.env_factory({"env": spec})()
     env.set_seed(args.seed)
     policy = recipes.load_policy(data, env)
+    if args.capacity and (not args.sweep or spec["name"] != "roundabout"):
+        raise ValueError(f"--capacity measures the built-in roundabout's entries beside a "
+                         f"--sweep report; got env {spec['name']!r} and "
+                         f"{len(args.sweep)} sweep(s)")
     if not recipes.is_multiagent(env):
         if args.sweep:
             raise ValueError("--sweep needs a traffic env trained with --style")
@@ -354,7 +362,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         for group, m in traffic_metrics(env, policy.module, args.steps,
                                         deterministic=not args.stochastic).items():
             print(f"{group}: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                                           for k, v in m.to_dict().items()))
+                                           for k, v in m.to_dict().items()
+                                           if not isinstance(v, list)))  # not the histograms
         return 0
     return _sweep_report(args, data, spec, policy.actors, env)
 
@@ -378,7 +387,7 @@ def _other_env(spec: dict[str, Any], name: str, keep: dict[str, Any]) -> dict[st
 
 def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str, Any],
                   actors: dict[str, Any], env: Any) -> int:
-    from microtraffic.eval.report import summary_table, write_report
+    from microtraffic.eval.report import capacity_table, summary_table, write_report
     from microtraffic.eval.sweep import (
         StyleExtrapolationWarning,
         baseline_drivers,
@@ -410,6 +419,13 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
         if not args.no_idm:
             results[key][baseline] = style_sweep(spec, None, key, values, steps=args.steps,
                                                  num_envs=num_envs, seed=args.seed, idm=True)
+    capacity = None
+    if args.capacity:
+        from microtraffic.eval.capacity import entry_capacity
+
+        capacity = {"learned": entry_capacity(spec, data, seed=args.seed)}
+        if not args.no_idm:
+            capacity[baseline] = entry_capacity(spec, None, seed=args.seed)
     out = args.report or Path(args.checkpoint).parent / "report"
     source = f"pretrained:{Path(args.checkpoint).name}" if args.pretrained else str(args.checkpoint)
     write_report(out, results, group=group, meta={"checkpoint": source, "env": spec["name"],
@@ -417,10 +433,12 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
                                                   "actions": "sampled" if args.stochastic
                                                   else "mode",
                                                   "counters": data["counters"]},
-                 trained_ranges=ranges)
+                 trained_ranges=ranges, capacity=capacity)
     if gif:
         _episode_gif(env, list(actors.values()), out / "episode.gif", args.seed)
     print(summary_table(results, group, ranges))
+    if capacity:
+        print(capacity_table(capacity))
     print(f"report: {out}")
     return 0
 

@@ -33,7 +33,8 @@ from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS, combine, rew
 from microtraffic.sim import layouts
 from microtraffic.sim.draw import top_view
 from microtraffic.sim.features import OWN_STATE, features, num_features, numeric
-from microtraffic.sim.network import Network, RoadNetwork
+from microtraffic.sim.layouts import RoundaboutDraw
+from microtraffic.sim.network import Network, RoadNetwork, union
 from microtraffic.sim.world import World, WorldConfig
 
 OBS_MODES = ("features", "raster")
@@ -76,7 +77,9 @@ class TrafficEnv(EnvBase):
     """Batched traffic environment on any compiled layout (see the module docstring).
 
     ``layout`` is a :class:`~microtraffic.sim.network.Network` or a
-    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here). The world's rules
+    :class:`~microtraffic.sim.network.RoadNetwork` builder (compiled here), or a sequence of
+    them: one layout per environment, environment ``e`` on layout ``e % len(layout)`` unless
+    ``layout_of_env`` says (:func:`~microtraffic.sim.network.union`). The world's rules
     are ``world`` (a :class:`~microtraffic.sim.world.WorldConfig`), or its fields given as
     keyword arguments (``dt``, ``density``, ``max_vehicle_steps``, ``spawn_speed``,
     ``danger_time``, ``violation_brake``: defined once, there); the
@@ -90,7 +93,7 @@ class TrafficEnv(EnvBase):
 
     def __init__(
         self,
-        layout: Network | RoadNetwork,
+        layout: Network | RoadNetwork | Sequence[Network | RoadNetwork],
         *,
         num_envs: int = 1,
         typologies: Mapping[str | Typology, int] | None = None,
@@ -110,6 +113,7 @@ class TrafficEnv(EnvBase):
         raster_frames: int = 4,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        layout_of_env: torch.Tensor | Sequence[int] | None = None,
         **world_options: Any,
     ) -> None:
         if obs_mode not in OBS_MODES:
@@ -134,9 +138,7 @@ class TrafficEnv(EnvBase):
             weights[k] = float(w)
         device = torch.device(device)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        net = layout.compile() if isinstance(layout, RoadNetwork) else layout
-        if not isinstance(net, Network):
-            raise TypeError(f"layout must be a Network or RoadNetwork, got {type(layout).__name__}")
+        net = _compiled(layout)
 
         self.num_envs = num_envs
         self.obs_mode, self.action_mode = obs_mode, action_mode
@@ -180,7 +182,7 @@ class TrafficEnv(EnvBase):
         self._gen.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item())
                               if seed is None else int(seed))
         self.world = World(net, slot_params, num_envs, world, device=device,
-                           generator=self._gen)
+                           generator=self._gen, layout_of_env=layout_of_env)
         self.action_values = {
             g: torch.tensor(t.actions, dtype=torch.float32, device=device)
             for g, t in self.typologies.items()
@@ -461,6 +463,23 @@ class TrafficEnv(EnvBase):
         return top_view(self.world, env_index, size, colours)
 
 
+def _compiled(layout: Any) -> Network:
+    """One compiled table of a layout or of a sequence of layouts (their union)."""
+    def one(x: Any) -> Network:
+        net = x.compile() if isinstance(x, RoadNetwork) else x
+        if not isinstance(net, Network):
+            raise TypeError(f"layout must be a Network or RoadNetwork (or a sequence of them), "
+                            f"got {type(x).__name__}")
+        return net
+
+    if isinstance(layout, (Network, RoadNetwork)):
+        return one(layout)
+    if isinstance(layout, Sequence) and not isinstance(layout, str):
+        nets = [one(x) for x in layout]
+        return nets[0] if len(nets) == 1 else union(nets)
+    return one(layout)
+
+
 def _layout_kwargs(kw: dict[str, Any], names: Sequence[str]) -> dict[str, Any]:
     return {k: kw.pop(k) for k in list(kw) if k in names}
 
@@ -469,15 +488,43 @@ def make_roundabout(
     num_envs: int = 1,
     typologies: Mapping[str, int] | None = None,
     obs_mode: str = "features",
-    arms: int = 3,
-    radius: float = 15.0,
-    arm_length: float = 40.0,
+    arms: int | None = None,
+    radius: float | None = None,
+    arm_length: float | Sequence[float] | None = None,
+    draw: RoundaboutDraw | Mapping[str, Any] | bool | None = None,
+    layouts: int = 16,
+    layout_seed: int | None = None,
     **kwargs: Any,
 ) -> TrafficEnv:
-    """Single-lane roundabout (default: three arms, ring radius 15 m, 40 m arms, 8 cars)."""
+    """Single-lane roundabout (default: three arms, ring radius 15 m, 40 m arms, 8 cars).
+
+    ``draw`` (a :class:`~microtraffic.sim.layouts.RoundaboutDraw`, a mapping of its fields, or
+    True for its defaults) instead draws ``layouts`` roundabouts from that distribution with
+    ``layout_seed`` (default: the env's ``seed``, else the global torch generator) and spreads
+    them over the lanes, so one batch trains on many layouts. ``arms``, ``radius``,
+    ``arm_length``, ``angles`` then clash with it: give a layout or a draw, not both.
+    """
     lay = _layout_kwargs(kwargs, ("lane_width", "angles"))
-    net = _cached_roundabout(arms, float(radius), float(arm_length),
-                             float(lay.get("lane_width", 3.5)),
+    lane_width = float(lay.get("lane_width", 3.5))
+    if draw is not None and draw is not False:
+        fixed = {k: v for k, v in (("arms", arms), ("radius", radius),
+                                   ("arm_length", arm_length), ("angles", lay.get("angles")))
+                 if v is not None}
+        if fixed:
+            raise ValueError(f"give a layout ({', '.join(fixed)}) or a draw, not both "
+                             f"(draw=False runs the layout alone)")
+        if layout_seed is None:
+            seed = kwargs.get("seed")
+            layout_seed = (int(seed) if seed is not None
+                           else int(torch.randint(2**31 - 1, (1,)).item()))
+        net = _cached_draw(RoundaboutDraw.of(draw), layouts, int(layout_seed), lane_width,
+                           used=min(layouts, num_envs) if isinstance(layouts, int) else 1)
+        return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode,
+                          **kwargs)
+    net = _cached_roundabout(3 if arms is None else arms,
+                             15.0 if radius is None else float(radius),
+                             _hashable(40.0 if arm_length is None else arm_length),
+                             lane_width,
                              tuple(lay["angles"]) if lay.get("angles") is not None else None)
     return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode, **kwargs)
 
@@ -499,16 +546,33 @@ def make_intersection(
 # what the factories take through **kwargs, so a misspelt name fails before anything is built
 make_roundabout.accepted_kwargs = plugins.forwarded_kwargs(  # type: ignore[attr-defined]
     make_roundabout, TrafficEnv, WorldConfig, extra=("lane_width", "angles"))
+# the keyword arguments that name one layout: an override of them replaces a recipe's draw
+make_roundabout.layout_kwargs = ("arms", "radius", "arm_length", "angles")  # type: ignore[attr-defined]
 make_intersection.accepted_kwargs = plugins.forwarded_kwargs(  # type: ignore[attr-defined]
     make_intersection, TrafficEnv, WorldConfig, extra=("lane_width",))
 
-_CACHE: dict[tuple, Network] = {}
+_CACHE: dict[tuple, Network] = {}  # compiled layouts, and unions of drawn ones
+
+
+def _hashable(x: float | Sequence[float]) -> float | tuple[float, ...]:
+    return float(x) if isinstance(x, (int, float)) else tuple(float(v) for v in x)
 
 
 def _cached_roundabout(arms, radius, arm_length, lane_width, angles) -> Network:
     key = ("roundabout", arms, radius, arm_length, lane_width, angles)
     if key not in _CACHE:
         _CACHE[key] = layouts.roundabout(arms, radius, arm_length, lane_width, angles)
+    return _CACHE[key]
+
+
+def _cached_draw(draw: RoundaboutDraw, count: int, seed: int, lane_width: float,
+                 used: int) -> Network:
+    """The union of the first ``used`` of ``count`` drawn layouts: lane ``e`` drives layout
+    ``e % count``, so fewer lanes than layouts never reach the others (not compiled)."""
+    key = ("draw", draw, count, seed, lane_width, used)
+    if key not in _CACHE:
+        _CACHE[key] = union([layouts.roundabout(**kw, lane_width=lane_width)
+                             for kw in draw.samples(count, seed)[:used]])
     return _CACHE[key]
 
 

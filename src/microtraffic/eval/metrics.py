@@ -4,13 +4,15 @@ Per agent group, over a fixed number of world steps: the positive-ending ratio (
 ended), crash and timeout ratios, mean speed over the vehicle-steps on the road, mean travel
 time of the vehicles that arrived, the mean accepted gap at the conflict-zone entry, the
 throughput in vehicles per minute and environment, and the mean return of the vehicles that
-ended (the reward the policy was trained on, e.g. the style reward).
+ended (the reward the policy was trained on, e.g. the style reward). On microtraffic's own
+simulator also the surrogate safety measures of :mod:`microtraffic.eval.safety` (PET at
+merges and crossings, minimum time-to-collision per vehicle), NaN elsewhere.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import torch
@@ -19,6 +21,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from microtraffic.a3c.episodes import EpisodeReturns
+from microtraffic.eval.safety import SafetyRecorder
+from microtraffic.sim.world import World
 
 
 @dataclass
@@ -35,6 +39,14 @@ class TrafficMetrics:
     mean_entry_gap: float
     throughput_per_min: float
     mean_return: float = math.nan
+    pet_events: int = 0
+    pet_below_1_5s: float = math.nan  # share of passages with a PET under 1.5 s
+    median_pet: float = math.nan
+    ttc_vehicles: int = 0
+    ttc_below_1_5s: float = math.nan  # share of vehicles whose minimum TTC was under 1.5 s
+    median_min_ttc: float = math.nan
+    pet_histogram: list[int] = field(default_factory=list)  # per 0.5 s, 0-10 s
+    min_ttc_histogram: list[int] = field(default_factory=list)
 
     @property
     def positive_ratio(self) -> float:
@@ -79,10 +91,11 @@ class _Tally:
         gap = info["entry_gap"].squeeze(-1)
         self.gaps.append(gap[~torch.isnan(gap)])
 
-    def result(self, minutes: float) -> TrafficMetrics:
+    def result(self, minutes: float, safety: dict[str, Any] | None = None) -> TrafficMetrics:
         travel = torch.cat(self.travel) if self.travel else torch.zeros(0)
         gaps = torch.cat(self.gaps) if self.gaps else torch.zeros(0)
         return TrafficMetrics(
+            **(safety or {}),
             ended=self.ended, arrived=self.arrived, crashed=self.crashed,
             timed_out=self.timed_out, vehicle_steps=self.steps,
             mean_speed=self.speed / self.steps if self.steps else math.nan,
@@ -111,12 +124,24 @@ def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 100
     lanes = max(1, env.batch_size.numel())
     tallies = {g: _Tally(g) for g in groups}
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    base = getattr(env, "base_env", env)
+    recorder = None
     with torch.no_grad(), set_exploration_type(mode):
         td = env.reset()
+        if isinstance(getattr(base, "world", None), World):
+            recorder = SafetyRecorder(base.world)
         for _ in range(steps):
             td, td_next = env.step_and_maybe_reset(policy(td))
+            if recorder is not None:
+                recorder.observe()
             for g in groups:
                 tallies[g].add(td, g)
             td = td_next
     minutes = steps * dt / 60.0 * lanes
-    return {g: t.result(minutes) for g, t in tallies.items()}
+    out = {}
+    for g, t in tallies.items():
+        safety = None
+        if recorder is not None and g in getattr(base, "group_slices", {}):
+            safety = recorder.result(base.group_slices[g]).summary()
+        out[g] = t.result(minutes, safety)
+    return out

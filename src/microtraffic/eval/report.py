@@ -2,7 +2,9 @@
 
 Learned drivers and the IDM baseline are shown side by side for each swept style parameter:
 positive-ending ratio and mean speed against the parameter's value, as in the thesis's Fig. 4,
-plus crash ratio, accepted entry gap and throughput.
+plus crash ratio, accepted entry gap, throughput and the surrogate safety measures
+(:mod:`microtraffic.eval.safety`: shares of PETs and minimum TTCs under 1.5 s); ``safety.png``
+draws their distributions, pooled over each sweep's values.
 
 ``metrics.json`` is strict JSON (a metric that could not be measured, NaN, is ``null``), so
 any JSON reader can load it. Given the model's trained style ranges, rows whose value lies
@@ -28,9 +30,12 @@ PLOTTED = (
     ("crash_ratio", "crash ratio"),
     ("mean_entry_gap", "accepted entry gap (s)"),
     ("throughput_per_min", "throughput (veh/min/env)"),
+    ("pet_below_1_5s", "PET < 1.5 s (share of passages)"),
+    ("ttc_below_1_5s", "min TTC < 1.5 s (share of vehicles)"),
 )
 TABLE = ("positive_ratio", "crash_ratio", "timeout_ratio", "mean_speed", "mean_travel_time",
-         "mean_entry_gap", "throughput_per_min", "mean_return")
+         "mean_entry_gap", "throughput_per_min", "mean_return", "pet_below_1_5s",
+         "ttc_below_1_5s")
 
 
 Ranges = Mapping[str, Sequence[float]]
@@ -110,12 +115,16 @@ def summary_table(results: Mapping[str, Mapping[str, Sweep]], group: str,
 
 def write_report(out_dir: str | Path, results: Mapping[str, Mapping[str, Sweep]], *,
                  group: str, meta: Mapping[str, Any] | None = None,
-                 trained_ranges: Ranges | None = None) -> Path:
+                 trained_ranges: Ranges | None = None,
+                 capacity: Mapping[str, Sequence[Mapping[str, float]]] | None = None) -> Path:
     """Write ``metrics.json``, one PNG per swept key and ``summary.txt`` into ``out_dir``.
 
     ``results`` maps a swept key to ``{driver name: sweep}`` (drivers e.g. ``learned``,
     ``idm``). ``trained_ranges`` (:func:`microtraffic.eval.sweep.trained_ranges`) labels the
     rows outside them as extrapolation and shades the trained range in the plots.
+    ``capacity`` maps a driver to its entry-capacity ramp
+    (:func:`microtraffic.eval.capacity.entry_capacity`): stored under ``"capacity"`` and drawn
+    beside HCM 2010's curve in ``capacity.png``.
     """
     import matplotlib
 
@@ -133,9 +142,17 @@ def write_report(out_dir: str | Path, results: Mapping[str, Mapping[str, Sweep]]
     if trained_ranges is not None:
         data["trained_ranges"] = {k: [float(trained_ranges[k][0]), float(trained_ranges[k][1])]
                                   for k in results if k in trained_ranges}
+    if capacity:
+        data["capacity"] = {d: [dict(r) for r in rows] for d, rows in capacity.items()}
     _write_json(out / "metrics.json", data)
+    if capacity:
+        _capacity_plot(plt, out / "capacity.png", capacity)
+    cols = math.ceil(len(PLOTTED) / 2)
     for key, drivers in results.items():
-        fig, axes = plt.subplots(1, len(PLOTTED), figsize=(4 * len(PLOTTED), 3.4))
+        fig, grid = plt.subplots(2, cols, figsize=(4 * cols, 6.8))
+        axes = list(grid.flat)
+        for ax in axes[len(PLOTTED):]:
+            ax.axis("off")
         for ax, (metric, label) in zip(axes, PLOTTED):
             for driver, sweep in drivers.items():
                 rows = _rows(sweep, group)
@@ -153,8 +170,79 @@ def write_report(out_dir: str | Path, results: Mapping[str, Mapping[str, Sweep]]
         fig.tight_layout()
         fig.savefig(out / f"sweep_{key}.png", dpi=90)
         plt.close(fig)
+    _safety_plot(plt, out / "safety.png", results, group)
     (out / "summary.txt").write_text(summary_table(results, group, trained_ranges) + "\n")
     return out
+
+
+def capacity_table(capacity: Mapping[str, Sequence[Mapping[str, float]]]) -> str:
+    """One line per (driver, demand level) of an entry-capacity ramp."""
+    head = (f"{'driver':>8s} {'demand':>7s} {'circulating':>11s} {'capacity':>8s} "
+            f"{'HCM 2010':>8s} {'vs HCM %':>8s} {'crashes':>7s} {'timeouts':>8s}")
+    lines = [head, "-" * len(head)]
+    for driver, rows in capacity.items():
+        for r in rows:
+            dev = 100 * (r["capacity"] - r["hcm"]) / r["hcm"]
+            lines.append(f"{driver:>8s} {r['demand']:7.0f} {r['circulating']:11.0f} "
+                         f"{r['capacity']:8.0f} {r['hcm']:8.0f} {dev:8.1f} "
+                         f"{_cell(r['crash_ratio'], 7)} {_cell(r['timeout_ratio'], 8)}")
+    return "\n".join(lines)
+
+
+def _capacity_plot(plt: Any, path: Path,
+                   capacity: Mapping[str, Sequence[Mapping[str, float]]]) -> None:
+    from microtraffic.eval.capacity import hcm_capacity
+
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    top = max([r["circulating"] for rows in capacity.values() for r in rows] + [800.0]) * 1.1
+    xs = [top * i / 100 for i in range(101)]
+    ax.plot(xs, [hcm_capacity(x) for x in xs], "k-", label="HCM 2010: 1130 exp(-0.001 v_c)")
+    for driver, rows in capacity.items():
+        ax.plot([r["circulating"] for r in rows], [r["capacity"] for r in rows], "o-",
+                label=driver)
+    ax.set_xlabel("circulating flow v_c (veh/h)")
+    ax.set_ylabel("entry capacity (veh/h)")
+    ax.set_title("Saturated entry of a single-lane roundabout", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _safety_plot(plt: Any, path: Path, results: Mapping[str, Mapping[str, Sweep]],
+                 group: str) -> None:
+    """Cumulative distributions of PET and minimum TTC per driver, pooled over each sweep's
+    values (one row per swept key), with the 1.5 s conflict line."""
+    import numpy as np
+
+    from microtraffic.eval.safety import BIN, THRESHOLD
+
+    keys = list(results)
+    fig, axes = plt.subplots(len(keys), 2, figsize=(9, 3.4 * len(keys)), squeeze=False)
+    for row, key in zip(axes, keys):
+        for ax, (hist, label) in zip(row, (("pet_histogram", "PET at merges and crossings (s)"),
+                                           ("min_ttc_histogram", "minimum TTC per vehicle (s)"))):
+            for driver, sweep in results[key].items():
+                counts = [m[group].to_dict().get(hist) or [] for _, m in sweep]
+                counts = [c for c in counts if c]
+                if not counts:
+                    continue
+                total = np.sum(np.array(counts), 0)
+                if total.sum() == 0:
+                    continue
+                edges = np.arange(1, len(total) + 1) * BIN
+                ax.step(edges, np.cumsum(total) / total.sum(), where="post", label=driver)
+            ax.axvline(THRESHOLD, color="0.5", ls="--", lw=1)
+            ax.set_xlabel(label)
+            ax.set_ylabel("share at most")
+            ax.set_title(f"{key.replace('_', ' ')} sweep, pooled", fontsize=9)
+            ax.grid(alpha=0.3)
+        row[0].legend()
+    fig.suptitle(f"{group}: surrogate safety (dashed: 1.5 s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def sweep_keys(results: Mapping[str, Any]) -> Sequence[str]:

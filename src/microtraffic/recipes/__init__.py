@@ -151,19 +151,40 @@ class Policy:
         return actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
 
     def env_spec(self, **overrides: Any) -> dict[str, Any]:
-        """The recipe's env (name, kwargs, transforms), with ``overrides`` of its kwargs."""
+        """The recipe's env (name, kwargs, transforms), with ``overrides`` of its kwargs
+        (merged by :func:`override_kwargs`)."""
         spec = self.recipe["env"]
-        return {**spec, "kwargs": {**spec["kwargs"], **overrides}}
+        return {**spec, "kwargs": override_kwargs(spec["name"], spec["kwargs"], overrides)}
+
+
+def override_kwargs(env_name: str, kwargs: Mapping[str, Any],
+                    overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """``kwargs`` of env ``env_name`` with ``overrides``. An override that names one layout
+    (the factory's ``layout_kwargs``, e.g. the roundabout's ``arms``) replaces a layout draw
+    of ``kwargs`` (``draw``, ``layouts``, ``layout_seed``), unless it sets ``draw`` itself:
+    asking for four arms means that roundabout, not four-armed draws."""
+    merged = {**kwargs, **overrides}
+    if "draw" in overrides or not kwargs.get("draw"):
+        return merged
+    from microtraffic import plugins
+
+    layout_keys = set(getattr(plugins.load(plugins.ENVS, env_name), "layout_kwargs", ()))
+    if layout_keys & set(overrides):
+        for key in ("draw", "layouts", "layout_seed"):
+            if key not in overrides:
+                merged.pop(key, None)
+    return merged
 
 
 def env_spec_of(checkpoint: Mapping[str, Any], **overrides: Any) -> dict[str, Any]:
-    """A checkpoint's env spec with ``overrides`` of its kwargs (checked: it has a recipe)."""
+    """A checkpoint's env spec with ``overrides`` of its kwargs (checked: it has a recipe;
+    merged by :func:`override_kwargs`)."""
     recipe = checkpoint.get("meta", {})
     if "env" not in recipe or "nets" not in recipe:
         raise ValueError("the checkpoint holds no env/nets recipe to rebuild from (it was not "
                          "written by microtraffic train or with a recipe in meta)")
     spec = recipe["env"]
-    return {**spec, "kwargs": {**spec["kwargs"], **overrides}}
+    return {**spec, "kwargs": override_kwargs(spec["name"], spec["kwargs"], overrides)}
 
 
 def load_policy(checkpoint: str | os.PathLike[str] | Mapping[str, Any],

@@ -63,7 +63,10 @@ def top_view(world: World, env_index: int, size: int, colours: np.ndarray) -> np
     ``colours[i]`` (``[N, 3]`` uint8)."""
     if not 0 <= env_index < world.E:
         raise IndexError(f"env_index must be in [0, {world.E}), got {env_index}")
-    bg, (x0, y0), res = background(world.net, size)
+    net = world.net
+    if net.parts is not None:  # a union: draw this environment's own layout
+        net = net.parts[int(world.layout_of_env[env_index])]
+    bg, (x0, y0), res = background(net, size)
     img = bg.copy()
     active = world.active[env_index].cpu().numpy()
     if not active.any():

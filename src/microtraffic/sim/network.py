@@ -190,12 +190,21 @@ class Network:
     extras: dict = field(default_factory=dict)
     c_kind: Tensor | None = None  # [R, R, K] int8: CROSS, MERGE or DIVERGE
     lane_yield: Tensor | None = None  # [lanes, lanes] bool: lane a gives way to lane b
+    # a union of layouts (see ``union``): the layouts, and the one each route and entry is in
+    parts: list[Network] | None = None
+    route_part: Tensor | None = None  # [R] long
+    entry_part: Tensor | None = None  # [entries] long
 
     @property
     def entry_demand(self) -> tuple[float | None, ...]:
         """Design arrival rate of each entry lane (vehicles/hour; None: not set)."""
         by_name = {lane.name: lane for lane in self.lanes}
         return tuple(by_name[name].demand for name in self.entry_lanes)
+
+    @property
+    def num_parts(self) -> int:
+        """How many layouts this table holds (1 unless built by :func:`union`)."""
+        return 1 if self.parts is None else len(self.parts)
 
     @property
     def num_routes(self) -> int:
@@ -211,6 +220,8 @@ class Network:
         for name, value in vars(self).items():
             kw[name] = value.to(device) if isinstance(value, Tensor) else value
         kw["extras"] = {}
+        if self.parts is not None:
+            kw["parts"] = [p.to(device) for p in self.parts]
         return Network(**kw)
 
     def conflict_tables(self, lengths: Sequence[float]) -> ConflictTables:
@@ -405,6 +416,10 @@ def vehicle_conflicts(net: Network, sizes: Sequence[tuple[float, float]]) -> Con
     key = ("vehicle_conflicts", tuple((float(a), float(b)) for a, b in sizes))
     if key in net.extras:
         return net.extras[key]
+    if net.parts is not None:  # layouts never meet: each one's tables, block by block
+        t = _block_tables([vehicle_conflicts(p, sizes) for p in net.parts])
+        net.extras[key] = t
+        return t
     R, C, ds = net.num_routes, len(sizes), net.ds
     valid, point = net.c_valid.cpu(), net.c_point.cpu().double()
     c_in, c_out = net.c_in.cpu().double(), net.c_out.cpu().double()
@@ -815,3 +830,101 @@ def _pack_zones(zones: _Zones, R: int) -> dict[str, Tensor]:
             c_yield[a, b, k] = ya
     return {"valid": c_valid, "point": c_point, "in": c_in, "out": c_out, "merge": c_merge,
             "yield": c_yield, "kind": c_kind}
+
+
+def union(nets: Sequence[Network]) -> Network:
+    """Several layouts in one table, so one batched :class:`~microtraffic.sim.world.World`
+    can run a different layout in each environment (``World(layout_of_env=...)``).
+
+    Routes, entries and exits are the layouts' own, one layout after the other; lane names get
+    the prefix ``"k/"`` of their layout. Routes of different layouts have no conflicts and no
+    shared positions, and the layouts keep their own coordinates: an environment only ever
+    holds vehicles of its own layout, so they never meet. Geometry that looks at all lanes
+    (rasters, pictures, swept paths) goes through ``parts``.
+    """
+    nets = list(nets)
+    if not nets:
+        raise ValueError("union needs at least one layout")
+    for n in nets:
+        if not isinstance(n, Network):
+            raise TypeError(f"union takes compiled Networks, got {type(n).__name__}")
+        if n.parts is not None:
+            raise ValueError("union of unions: pass the layouts themselves")
+        if n.ds != nets[0].ds or n.lane_width != nets[0].lane_width:
+            raise ValueError(
+                f"layouts in a union must share ds and lane_width, got ds {n.ds} / "
+                f"{nets[0].ds} and lane_width {n.lane_width} / {nets[0].lane_width}")
+    nets = [n.to("cpu") for n in nets]
+    R = sum(n.num_routes for n in nets)
+    S = max(n.num_samples for n in nets)
+    K = max(n.c_valid.shape[-1] for n in nets)
+    nl = sum(len(n.lanes) for n in nets)
+    points = torch.zeros(R, S, 2)
+    heading = torch.zeros(R, S)
+    smap = torch.full((R, R, S), math.nan)
+    dtypes = {"c_valid": torch.bool, "c_point": torch.float32, "c_in": torch.float32,
+              "c_out": torch.float32, "c_merge": torch.bool, "c_yield": torch.bool,
+              "c_kind": torch.int8}
+    c = {name: torch.zeros(R, R, K, dtype=dt) for name, dt in dtypes.items()}
+    lane_yield = torch.zeros(nl, nl, dtype=torch.bool)
+    lanes: list[Lane] = []
+    route_lanes: list[list[str]] = []
+    entry, exit_, entry_lanes, exit_lanes = [], [], [], []
+    route_part, entry_part = [], []
+    r0 = l0 = 0
+    for k, n in enumerate(nets):
+        r1, l1, s1 = r0 + n.num_routes, l0 + len(n.lanes), n.num_samples
+        points[r0:r1, :s1] = n.points
+        # past its table a route runs on straight, as every route does past its end
+        step = n.points[:, -1] - n.points[:, -2]
+        extra = torch.arange(1, S - s1 + 1, dtype=points.dtype)[None, :, None]
+        points[r0:r1, s1:] = n.points[:, -1:] + extra * step[:, None]
+        heading[r0:r1, :s1] = n.heading
+        heading[r0:r1, s1:] = n.heading[:, -1:]
+        smap[r0:r1, r0:r1, :s1] = n.smap
+        k_n = n.c_valid.shape[-1]
+        for name in c:
+            value = getattr(n, name)
+            if value is None:  # c_kind of hand-made tables
+                value = torch.where(n.c_merge, MERGE, CROSS).to(torch.int8)
+            c[name][r0:r1, r0:r1, :k_n] = value.to(c[name].dtype)
+        if n.lane_yield is not None:
+            lane_yield[l0:l1, l0:l1] = n.lane_yield
+        prefix = f"{k}/"
+        lanes += [Lane(prefix + la.name, la.points, la.priority, la.arm, la.length, la.demand)
+                  for la in n.lanes]
+        route_lanes += [[prefix + name for name in r] for r in n.route_lanes]
+        entry.append(n.entry + len(entry_lanes))
+        exit_.append(n.exit + len(exit_lanes))
+        entry_lanes += [prefix + name for name in n.entry_lanes]
+        exit_lanes += [prefix + name for name in n.exit_lanes]
+        route_part += [k] * n.num_routes
+        entry_part += [k] * len(n.entry_lanes)
+        r0, l0 = r1, l1
+    return Network(
+        ds=nets[0].ds, lane_width=nets[0].lane_width, lanes=lanes, route_lanes=route_lanes,
+        points=points, heading=heading, length=torch.cat([n.length for n in nets]),
+        entry=torch.cat(entry), exit=torch.cat(exit_), entry_lanes=entry_lanes,
+        exit_lanes=exit_lanes, smap=smap, **c,
+        # every environment holds one layout: the smallest bounds the slots
+        lane_capacity_m=min(n.lane_capacity_m for n in nets),
+        lane_yield=lane_yield, parts=nets,
+        route_part=torch.tensor(route_part), entry_part=torch.tensor(entry_part))
+
+
+def _block_tables(tables: Sequence[ConflictTables]) -> ConflictTables:
+    """Per-layout conflict tables ``[C, C, R_k, R_k, K_k]`` as one block-diagonal table."""
+    C = tables[0].valid.shape[0]
+    R = sum(t.valid.shape[2] for t in tables)
+    K = max(t.valid.shape[-1] for t in tables)
+    out = {}
+    for f in fields(ConflictTables):
+        x = torch.zeros(C, C, R, R, K, dtype=getattr(tables[0], f.name).dtype)
+        r0 = 0
+        for t in tables:
+            part = getattr(t, f.name)
+            r1 = r0 + part.shape[2]
+            x[:, :, r0:r1, r0:r1, : part.shape[-1]] = part
+            r0 = r1
+        out[f.name] = x
+    return ConflictTables(**out)

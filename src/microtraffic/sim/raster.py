@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from microtraffic.sim.geometry import stamp
+from microtraffic.sim.network import Network
 from microtraffic.sim.world import World
 
 STOP_LINE_HALF_WIDTH = 0.4  # m: give-way lines in the raster's layer 2
@@ -53,8 +54,11 @@ class Rasterizer:
         self.res = self.extent / self.size
         self.dtype = torch.uint8  # 0/1 layers: a quarter of float32's memory and traffic
         self.shape = (3 + self.frames, self.size, self.size)
-        static = self._precompute()  # [R, Q, 3, H * W] uint8 0/1
-        self.Q = static.shape[1]
+        # [R, Q, 3, H * W] uint8 0/1; a union's layouts each on their own (they share the plane)
+        blocks = [self._precompute(n) for n in (world.net.parts or [world.net])]
+        self.Q = max(b.shape[1] for b in blocks)
+        static = torch.cat([torch.cat([b, b[:, -1:].expand(-1, self.Q - b.shape[1], -1, -1)], 1)
+                            for b in blocks])
         # flat rows, plus one blank row for empty slots
         flat = static.reshape(-1, 3, self.size * self.size)
         self.static = torch.cat([flat, torch.zeros_like(flat[:1])]).to(world.device)
@@ -76,8 +80,7 @@ class Rasterizer:
         self._half_diag = half_diag
 
     # ------------------------------------------------------------------ static layers
-    def _precompute(self) -> Tensor:
-        net = self.world.net
+    def _precompute(self, net: Network) -> Tensor:
         cpu_pts = net.points.cpu()
         R = net.num_routes
         wres = self.res / 2

@@ -162,6 +162,7 @@ class World:
         *,
         device: torch.device | str = "cpu",
         generator: torch.Generator | None = None,
+        layout_of_env: Tensor | Sequence[int] | None = None,
         **options: float,
     ) -> None:
         if config is None:
@@ -211,25 +212,39 @@ class World:
                 f"({net.lane_capacity_m:.0f} m) hold at most {capacity} vehicles"
             )
         # routes grouped by entry, for spawning
-        n_entries = len(net.entry_lanes)
+        n_all = len(net.entry_lanes)
         per_entry = [
-            [r for r in range(net.num_routes) if int(net.entry[r]) == e] for e in range(n_entries)
+            [r for r in range(net.num_routes) if int(net.entry[r]) == e] for e in range(n_all)
         ]
         width = max(len(x) for x in per_entry)
         table = torch.tensor([x + [x[0]] * (width - len(x)) for x in per_entry])
-        self.entry_routes = table.to(self.device)
-        self.entry_counts = torch.tensor([len(x) for x in per_entry], device=self.device)
-        self.n_entries = n_entries
-        self._entry_ids = torch.arange(n_entries, device=self.device)
+        counts = torch.tensor([len(x) for x in per_entry])
         entry_len = min(
             next(lane.length for lane in net.lanes if lane.name == name)
             for name in net.entry_lanes
         )
         self._short_entries = entry_len < self.spawn_clear + 1.0
         rates = torch.tensor(config.arrival_rates(net.entry_demand), dtype=torch.float64)
-        self.arrival_rate = rates.float().to(self.device)  # vehicles/s per entry
-        self._p_arrival = (-torch.expm1(-rates * self.dt)).float().to(self.device)
+        self.arrival_rate = rates.float().to(self.device)  # vehicles/s per entry of the table
         E, N = self.E, self.N
+        self.layout_of_env = self._layouts(net, layout_of_env)
+        # an environment's entries are its own layout's: local entry j of environment e is
+        # entry ``entry_of[e, j]`` of the table (a single layout: j itself); a layout with
+        # fewer entries than the most pads with entries that never see an arrival
+        part = (net.entry_part if net.entry_part is not None
+                else torch.zeros(n_all, dtype=torch.long)).cpu()
+        groups = [(part == k).nonzero()[:, 0].tolist() for k in range(net.num_parts)]
+        n_entries = max(len(g) for g in groups)
+        entry_map = torch.tensor([g + [g[0]] * (n_entries - len(g)) for g in groups])
+        real = torch.tensor([[j < len(g) for j in range(n_entries)] for g in groups])
+        lay = self.layout_of_env.cpu()
+        self.n_entries = n_entries
+        self.entry_of = entry_map[lay].to(self.device)  # [E, n_entries]
+        self._own_entries = real[lay].to(self.device)  # [E, n_entries] False on padding
+        self.entry_routes = table[entry_map[lay]].to(self.device)  # [E, n_entries, width]
+        self.entry_counts = counts[entry_map[lay]].to(self.device)  # [E, n_entries]
+        p_arrival = (-torch.expm1(-rates * self.dt)).float()[entry_map[lay]].to(self.device)
+        self._p_arrival = torch.where(self._own_entries, p_arrival, 0.0)
         z = dict(device=self.device)
         self.active = torch.zeros(E, N, dtype=torch.bool, **z)
         self.ending = torch.zeros(E, N, dtype=torch.bool, **z)
@@ -247,6 +262,21 @@ class World:
         self.arrivals = torch.zeros(E, n_entries, dtype=torch.long, **z)  # counted per entry
         self.lost = torch.zeros(E, n_entries, dtype=torch.long, **z)  # no room to wait
         self.interaction: Interaction = self._interact()
+
+    def _layouts(self, net: Network, layout_of_env: Tensor | Sequence[int] | None) -> Tensor:
+        """``[E]`` index of each environment's layout in a union (:func:`~microtraffic.sim.
+        network.union`); all 0 for a single layout. Default: layout ``e % num_parts``."""
+        L = net.num_parts
+        if layout_of_env is None:
+            return torch.arange(self.E, device=self.device) % L
+        idx = torch.as_tensor(layout_of_env).to(self.device)
+        if idx.shape != (self.E,) or idx.is_floating_point() or idx.dtype == torch.bool:
+            raise ValueError(f"layout_of_env must hold one integer per environment ({self.E}), "
+                             f"got {tuple(idx.shape)} of {idx.dtype}")
+        if bool(((idx < 0) | (idx >= L)).any()):
+            raise ValueError(f"layout_of_env must lie in [0, {L}) (the layouts of this "
+                             f"network), got {idx.tolist()}")
+        return idx.long()
 
     # ------------------------------------------------------------------ helpers
     def _rand(self, *shape: int) -> Tensor:
@@ -315,7 +345,7 @@ class World:
         self.waiting = self.waiting.masked_fill(envs[:, None], 0)
         self.arrivals = self.arrivals.masked_fill(envs[:, None], 0)
         self.lost = self.lost.masked_fill(envs[:, None], 0)
-        request = envs[:, None] & ~self._entry_blocked()
+        request = envs[:, None] & self._own_entries & ~self._entry_blocked()
         spawned = self._place(request, eligible=~self.active & m)
         self.interaction = self._interact()
         return spawned
@@ -327,19 +357,19 @@ class World:
         alive = self.active & ~self.ending
         if self._short_entries:
             # other routes may join within spawn_clear: look through the route map
-            rep = self.entry_routes[:, 0]  # [ne]
+            rep = self.entry_routes[:, :, 0]  # [E, ne]
             net, S = self.net, self.net.num_samples
             blocked = torch.zeros(E, ne, dtype=torch.bool, device=self.device)
             for pos in (self.s, self.s - self.length):
                 idx = (pos / net.ds).round().long().clamp(0, S - 1)  # [E, N]
-                flat = (rep[None, :, None] * net.num_routes + self.route[:, None, :]) * S
+                flat = (rep[:, :, None] * net.num_routes + self.route[:, None, :]) * S
                 on = torch.take(net.smap, flat + idx[:, None, :])  # [E, ne, N]
                 blocked |= ((on < self.spawn_clear) & alive[:, None, :]).any(-1)
             return blocked
         # an entry lane has no predecessor: only vehicles that started there are on it
         near = alive & (self.s - self.length < self.spawn_clear)
         entry = self.net.entry[self.route]  # [E, N]
-        return (near[:, :, None] & (entry[:, :, None] == self._entry_ids)).any(1)
+        return (near[:, :, None] & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
 
     def _arrive_and_admit(self, eligible: Tensor) -> Tensor:
         """New arrivals (Poisson per entry) join their entry's waiting line off the map; the
@@ -380,14 +410,14 @@ class World:
         ok = request & (rank < n_free)
         slot = torch.gather(order, 1, rank.clamp(0, N - 1))  # [E, ne]
         pick = (self._rand(E, ne) * self.entry_counts).long()
-        pick = pick.clamp_max(self.entry_routes.shape[1] - 1)
-        routes = self.entry_routes[torch.arange(ne, device=self.device)[None, :], pick]
+        pick = pick.clamp_max(self.entry_routes.shape[-1] - 1)
+        routes = self.entry_routes.gather(2, pick[..., None])[..., 0]  # [E, ne]
         slot = torch.where(ok, slot, N)  # failed requests write into a spare column
         spawned = torch.zeros(E, N + 1, dtype=torch.bool, device=self.device)
         spawned.scatter_(1, slot, ok)
         spawned = spawned[:, :N]
         route_new = torch.zeros(E, N + 1, dtype=torch.long, device=self.device)
-        route_new.scatter_(1, slot, routes.expand(E, ne))
+        route_new.scatter_(1, slot, routes)
         self.route = torch.where(spawned, route_new[:, :N], self.route)
         self.active = self.active | spawned
         self.s = torch.where(spawned, self.length.expand(E, N) + SPAWN_OFFSET, self.s)

@@ -1,0 +1,101 @@
+"""Surrogate safety measures (PET, minimum TTC) against hand-computed timings."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from traffic_helpers import constant_driver
+
+from microtraffic.agents import IDMParams, IDMPolicy
+from microtraffic.envs.traffic import make_roundabout
+from microtraffic.eval import traffic_metrics
+from microtraffic.eval.safety import HORIZON, SafetyMeasures, SafetyRecorder
+from microtraffic.sim import World, roundabout
+from microtraffic.sim.vehicle import VehicleParams
+
+
+@pytest.fixture(scope="module")
+def net():
+    return roundabout(arms=3)
+
+
+def _merge(net):
+    """(a, b, k): an entering route ``a`` that merges into ring route ``b`` at conflict ``k``."""
+    return next((a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
+                if net.c_yield[a, b, k] and net.c_merge[a, b, k])
+
+
+def _world(net, n=2):
+    w = World(net, [VehicleParams()] * n, 1, dt=0.2, density=0.0,
+              generator=torch.Generator().manual_seed(0))
+    w.reset(torch.zeros(1, dtype=torch.bool))
+    return w
+
+
+def _place(w, slot, route, s, v):
+    w.active[0, slot] = True
+    w.route[0, slot] = route
+    w.s[0, slot], w.v[0, slot] = s, v
+
+
+@pytest.mark.parametrize("lag", [0.8, 2.5])
+def test_pet_is_the_time_between_one_rear_clearing_and_the_other_front_arriving(net, lag):
+    a, b, k = _merge(net)
+    w = _world(net)
+    p_ring = float(w.conflicts.point[0, 0, b, a, k])
+    p_entry = float(w.conflicts.point[0, 0, a, b, k])
+    L, v = float(w.length[0]), 5.0
+    # the ring car's rear clears the merge point at t = 1 s; the entering car arrives lag later
+    _place(w, 1, b, p_ring + L - 1.0 * v, v)
+    _place(w, 0, a, p_entry - (1.0 + lag) * v, v)
+    w.interaction = w._interact()
+    rec = SafetyRecorder(w)
+    for _ in range(int((2.0 + lag) / w.dt) + 2):
+        w.step(torch.zeros(1, 2))
+        rec.observe()
+    m = rec.result()
+    assert m.pet.numel() == 1
+    assert float(m.pet[0]) == pytest.approx(lag, abs=1e-3)
+    assert float(rec.result(slice(1, 2)).pet.numel()) == 0  # credited to the second vehicle
+
+
+def test_min_ttc_is_the_gap_over_the_closing_speed(net):
+    w = _world(net)
+    route = 0
+    _place(w, 1, route, 30.0, 3.0)  # the leader, slower
+    _place(w, 0, route, 30.0 - w.length[0].item() - 12.0, 5.0)  # 12 m behind, 2 m/s faster
+    w.interaction = w._interact()
+    rec = SafetyRecorder(w)
+    steps = 10
+    for _ in range(steps):
+        w.step(torch.zeros(1, 2))
+        rec.observe()
+    ttc = rec.result(slice(0, 1)).min_ttc
+    assert ttc.numel() == 1  # a trip under way counts, with its minimum so far
+    assert float(ttc[0]) == pytest.approx((12.0 - 2.0 * steps * w.dt) / 2.0, abs=1e-3)
+    lead = rec.result(slice(1, 2)).min_ttc
+    assert float(lead[0]) == HORIZON  # nobody ahead of the leader
+
+
+def test_summary_shares_and_histograms():
+    m = SafetyMeasures(pet=torch.tensor([0.0, 1.0, 2.0, 12.0]), min_ttc=torch.tensor([10.0]))
+    s = m.summary()
+    assert s["pet_events"] == 4 and s["pet_below_1_5s"] == 0.5
+    assert s["ttc_below_1_5s"] == 0.0
+    assert sum(s["pet_histogram"]) == 4 and s["pet_histogram"][-1] == 1
+    empty = SafetyMeasures(pet=torch.zeros(0), min_ttc=torch.zeros(0)).summary()
+    assert math.isnan(empty["pet_below_1_5s"]) and empty["pet_histogram"] == [0] * 20
+
+
+def test_idm_keeps_clear_of_conflicts_that_random_driving_creates():
+    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
+    idm = traffic_metrics(env, IDMPolicy(env, IDMParams()), 300)["car"]
+    assert idm.pet_events > 100 and idm.ttc_vehicles > 100
+    assert idm.pet_below_1_5s < 0.01 and idm.ttc_below_1_5s < 0.02
+
+    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
+    reckless = traffic_metrics(env, constant_driver(2), 300)["car"]  # always accelerate
+    assert reckless.pet_below_1_5s > idm.pet_below_1_5s + 0.05
+    assert reckless.ttc_below_1_5s > idm.ttc_below_1_5s + 0.05
