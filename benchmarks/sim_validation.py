@@ -39,6 +39,7 @@ from pathlib import Path
 import torch
 
 from microtraffic.agents.idm import IDMParams, idm_accel
+from microtraffic.eval.capacity import hcm_capacity, priority_points
 from microtraffic.sim import (
     RoadNetwork,
     VehicleParams,
@@ -49,8 +50,6 @@ from microtraffic.sim import (
 )
 
 SECONDS_PER_HOUR = 3600.0
-HCM_INTERCEPT = 1130.0  # veh/h: HCM 2010 single-lane roundabout entry capacity at v_c = 0
-HCM_SLOPE = 1.0e-3  # h/veh
 CAPACITY_DT = 0.4  # s
 CAPACITY_SPAWN_SPEED = 3.0  # m/s: arrivals that keep a long queue fed (see the docstring)
 CAPACITY_ARM = 100.0  # m
@@ -365,16 +364,6 @@ def _critical_gap(net, route: int, other: int, p: IDMParams, other_speed: float)
     return need
 
 
-def _conflict_points(net, route: int) -> dict[int, float]:
-    """For every route that ``route`` gives way to: where on it their conflict point is."""
-    out = {}
-    for b in range(net.num_routes):
-        for k in net.c_valid[route, b].nonzero()[:, 0].tolist():
-            if bool(net.c_yield[route, b, k]):
-                out[b] = float(net.c_point[b, route, k])
-    return out
-
-
 def _capacity_table(title: str, first_col: str, levels, runs, t_c: float, t_f: float,
                     reference: Callable[[float], float] | None, ref_name: str) -> tuple:
     rows, points = [], []
@@ -405,7 +394,7 @@ def roundabout_capacity(out: Path, quick: bool) -> str:
         route_filter=lambda lanes: lanes[0].arm != lanes[-1].arm)
     entry = 0
     ours = next(r for r in range(net.num_routes) if int(net.entry[r]) == entry)
-    ref = _conflict_points(net, ours)
+    ref = priority_points(net, ours)
     levels = [0, 150, 300, 450, 600, 800] if not quick else [0, 250, 500]
     seconds, warmup, envs = (900.0, 120.0, 8) if not quick else (300.0, 90.0, 6)
     runs = [_capacity_run(net, [math.inf] + [float(q)] * (len(net.entry_lanes) - 1), seconds,
@@ -415,19 +404,17 @@ def roundabout_capacity(out: Path, quick: bool) -> str:
     speed = [r["priority speed"] for r in runs[1:]]
     t_c = _critical_gap(net, ours, next(iter(ref)), p, sum(speed) / len(speed))
 
-    def hcm(v_c: float) -> float:
-        return HCM_INTERCEPT * math.exp(-HCM_SLOPE * v_c)
-
     table, points = _capacity_table(
         f"Roundabout entry capacity (4 arms, r 15 m, {CAPACITY_ARM:.0f} m arms, entry 0 "
         f"saturated) against the circulating flow; drivers' effective t_c {t_c:.1f} s "
         f"(critical gap or clearing time + 0.5 s, plus a ring vehicle's time in the zone), "
         f"t_f {t_f:.2f} s (saturation flow); 'own gaps': the gap acceptance applied to the "
-        f"ring's measured headways", "demand/other arm", levels, runs, t_c, t_f, hcm, "HCM")
+        f"ring's measured headways", "demand/other arm", levels, runs, t_c, t_f, hcm_capacity,
+        "HCM")
 
     def draw(ax) -> None:
         xs = list(range(0, 1300, 20))
-        ax.plot(xs, [hcm(x) for x in xs], "k-", label="HCM 2010: 1130 exp(-0.001 v_c)")
+        ax.plot(xs, [hcm_capacity(x) for x in xs], "k-", label="HCM 2010: 1130 exp(-0.001 v_c)")
         ax.plot(xs, [_siegloch(x, t_c, t_f) for x in xs], "k--",
                 label=f"Siegloch, drivers' t_c={t_c:.1f} s, t_f={t_f:.1f} s")
         ax.plot(xs, [_harders(x, t_c, t_f) for x in xs], "k:", label="Harders, same gaps")
@@ -453,7 +440,7 @@ def minor_capacity(out: Path, quick: bool) -> str:
             route_filter=lambda lanes, keep=keep: lanes[1].name in keep)
         entries = net.entry_lanes
         minor = next(r for r, ln in enumerate(net.route_lanes) if ln[0] == "in1")
-        ref = _conflict_points(net, minor)
+        ref = priority_points(net, minor)
         runs = []
         for q in levels:  # the major demand q split over the major streams
             per = q / len(ref)

@@ -517,8 +517,10 @@ def make_roundabout(
             seed = kwargs.get("seed")
             layout_seed = (int(seed) if seed is not None
                            else int(torch.randint(2**31 - 1, (1,)).item()))
+        if isinstance(layouts, bool) or not isinstance(layouts, int) or layouts < 1:
+            raise ValueError(f"layouts must be an integer >= 1, got {layouts!r}")
         net = _cached_draw(RoundaboutDraw.of(draw), layouts, int(layout_seed), lane_width,
-                           used=min(layouts, num_envs) if isinstance(layouts, int) else 1)
+                           used=min(layouts, num_envs))
         return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode,
                           **kwargs)
     net = _cached_roundabout(3 if arms is None else arms,

@@ -38,6 +38,16 @@ def hcm_capacity(v_c: float) -> float:
     return HCM_INTERCEPT * math.exp(-HCM_SLOPE * v_c)
 
 
+def priority_points(net: Any, route: int) -> dict[int, float]:
+    """For every route that ``route`` gives way to: where on it their conflict point is."""
+    out = {}
+    for b in range(net.num_routes):
+        for k in net.c_valid[route, b].nonzero()[:, 0].tolist():
+            if bool(net.c_yield[route, b, k]):
+                out[b] = float(net.c_point[b, route, k])
+    return out
+
+
 def capacity_env(env_spec: Mapping[str, Any], demand: float, num_envs: int, seed: int):
     """The trained env (its kwargs and transforms) on the capacity layout, entry 0 saturated
     and ``demand`` veh/h at the others."""
@@ -100,14 +110,10 @@ def _run(env: Any, actors: Sequence[TensorDictModuleBase] | None, seconds: float
     line = torch.full((net.num_routes,), math.inf)
     for r, s_line in net.yield_lines():
         line[r] = s_line
-    ours = [r for r in range(net.num_routes) if int(net.entry[r]) == 0]
+    ours = next(r for r in range(net.num_routes) if int(net.entry[r]) == 0)
     point = torch.full((net.num_routes,), math.inf)  # the subject entry's merge point on the ring
-    for b in range(net.num_routes):
-        if int(net.entry[b]) == 0:
-            continue  # the entry's own routes share its lane, not its merge
-        for k in net.c_valid[ours[0], b].nonzero()[:, 0].tolist():
-            if bool(net.c_yield[ours[0], b, k]):
-                point[b] = float(net.c_point[b, ours[0], k])
+    for b, pos in priority_points(net, ours).items():
+        point[b] = pos
     line, point = line.to(w.device), point.to(w.device)
     entry0 = net.entry.to(w.device) == 0
     dt = w.dt

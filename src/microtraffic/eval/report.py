@@ -224,8 +224,8 @@ def _safety_plot(plt: Any, path: Path, results: Mapping[str, Mapping[str, Sweep]
         for ax, (hist, label) in zip(row, (("pet_histogram", "PET at merges and crossings (s)"),
                                            ("min_ttc_histogram", "minimum TTC per vehicle (s)"))):
             for driver, sweep in results[key].items():
-                counts = [m[group].to_dict().get(hist) or [] for _, m in sweep]
-                counts = [c for c in counts if c]
+                counts = [getattr(m[group], hist) for _, m in sweep]
+                counts = [c for c in counts if c]  # empty: not measured (no world)
                 if not counts:
                     continue
                 total = np.sum(np.array(counts), 0)

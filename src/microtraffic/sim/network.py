@@ -24,7 +24,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 from torch import Tensor
@@ -891,8 +891,7 @@ def union(nets: Sequence[Network]) -> Network:
         if n.lane_yield is not None:
             lane_yield[l0:l1, l0:l1] = n.lane_yield
         prefix = f"{k}/"
-        lanes += [Lane(prefix + la.name, la.points, la.priority, la.arm, la.length, la.demand)
-                  for la in n.lanes]
+        lanes += [replace(la, name=prefix + la.name) for la in n.lanes]
         route_lanes += [[prefix + name for name in r] for r in n.route_lanes]
         entry.append(n.entry + len(entry_lanes))
         exit_.append(n.exit + len(exit_lanes))
