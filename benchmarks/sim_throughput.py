@@ -92,6 +92,31 @@ of the loop, 8 s, before the change): the collector's rollout 74 % (the env step
 policy and the collector's own work 23 %), the loss and backward 20 % (TorchRL's value
 estimator 9 % of the loop, 6 % under ``torch.vmap``), the push and the weight copy the rest.
 
+Raster mode through the training loop (``--loop-only --raster-loop --quick --no-peers
+--threads 1``, idle machine, the recipe's env with ``obs_mode="raster"`` and the paper's net),
+agent-steps/s:
+
+==========================  ======  ======
+lanes                       16      64
+==========================  ======  ======
+env step alone              22,091  24,769
+one training worker         642     436
+ratio                       0.03    0.02
+==========================  ======  ======
+
+A 16-lane segment (1,280 agent-steps) takes 1.9 s, and the convolutions are most of it. The
+trunk (conv 16@8x8/4 -> conv 32@4x4/2 -> FC 256 on 7 x 84 x 84) is 4.2M multiply-adds per
+image; one core ran its forward over 1,280 images in 230 ms (23 G multiply-adds/s), forward
+and backward in 3.6x that. A training agent-step needs about nine forwards' worth: the
+policy's while collecting, the actor's and the critic's forward and backward in the loss
+(3.6 each) and the critic on the next step, 1.6 ms, which bounds a worker near 600
+agent-steps/s. cProfile of 9 segments (19 s of loop, after
+the env's one-off 14 s construction, 9.4 s of it precomputing the static layers): backward
+6.9 s, the convolutions' forward 3.8 s, the uint8-to-float conversions 4.0 s, the rest
+concatenation and the env. ``tune_allocator()`` in the worker cut a
+segment from 1.88 to 1.42 s (the float copies then reuse memory). The issue's 30k
+agent-steps/s through the loop is a GPU figure: 40x this worker's arithmetic.
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.
@@ -160,20 +185,21 @@ def bench_microtraffic(num_envs: int, obs_mode: str, seconds: float, cars: int =
     return _rate(step, seconds)
 
 
-def _recipe_env(lanes: int):
+def _recipe_env(lanes: int, obs_mode: str = "features"):
     """The main job's env (the shipped roundabout recipe, with its style transform)."""
     from microtraffic import recipes
     from microtraffic.envs import make_with_transforms
 
     spec = recipes.load_recipe("roundabout")["env"]
     return make_with_transforms(spec["name"], transforms=spec["transforms"],
-                                **{**spec["kwargs"], "num_envs": lanes, "seed": 0})
+                                **{**spec["kwargs"], "num_envs": lanes, "seed": 0,
+                                   "obs_mode": obs_mode})
 
 
-def bench_recipe_env(lanes: int, seconds: float) -> float:
+def bench_recipe_env(lanes: int, seconds: float, obs_mode: str = "features") -> float:
     """Lane-steps/s of the main job's env step alone (TorchRL ``step_and_maybe_reset``, one
     action reused): what a training worker could reach if learning cost nothing."""
-    env = _recipe_env(lanes)
+    env = _recipe_env(lanes, obs_mode)
     state = {"td": env.reset()}
     action = env.rand_action(state["td"].clone())["car", "action"].clone()
 
@@ -185,7 +211,7 @@ def bench_recipe_env(lanes: int, seconds: float) -> float:
     return _rate(step, seconds)
 
 
-def bench_training_loop(lanes: int, seconds: float) -> float:
+def bench_training_loop(lanes: int, seconds: float, obs_mode: str = "features") -> float:
     """Lane-steps/s of one A3C worker's loop on the main job's recipe: the real worker code
     (``microtraffic.a3c.worker._loop``: collector, loss, backward, push, weight copy) run in
     this process, timed after its first segments."""
@@ -201,7 +227,7 @@ def bench_training_loop(lanes: int, seconds: float) -> float:
 
     recipe = recipes.load_recipe("roundabout")
     config = _config(recipe, lanes, seconds)
-    env_factory = functools.partial(_recipe_env, lanes)
+    env_factory = functools.partial(_recipe_env, lanes, obs_mode)
     trainer = A3C(env_factory, recipes.nets_factory(recipe), config, progress=False,
                   logger=None)
     ctx = mp.get_context("spawn")
@@ -275,6 +301,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--seconds", type=float, default=None, help="time per measurement")
     parser.add_argument("--no-peers", action="store_true", help="skip highway-env and VMAS")
+    parser.add_argument("--raster-loop", action="store_true",
+                        help="also the training-loop rows in raster mode (16 and 64 lanes)")
+    parser.add_argument("--loop-only", action="store_true",
+                        help="only the main job's rows (env step against training worker)")
     parser.add_argument("--tune-allocator", action="store_true",
                         help="call microtraffic.sim.raster.tune_allocator() first (glibc)")
     args = parser.parse_args()
@@ -291,7 +321,8 @@ def main() -> None:
           f"({torch.get_num_threads()} threads)")
     sizes = (1, 64, 1024)
     ours: dict[tuple[int, str], float] = {}
-    for obs_mode, mode_sizes in (("features", sizes), ("raster", (1, 64, 256, 1024))):
+    for obs_mode, mode_sizes in () if args.loop_only else (
+            ("features", sizes), ("raster", (1, 64, 256, 1024))):
         for n in mode_sizes:
             if obs_mode == "raster" and n == 1024 and args.quick:
                 continue
@@ -299,9 +330,11 @@ def main() -> None:
             ours[(n, obs_mode)] = rate
             print(f"microtraffic roundabout {obs_mode:8s} num_envs={n:5d}: "
                   f"{rate:12,.0f} agent-steps/s ({n * CARS / rate * 1e3:7.2f} ms per step)")
-    bare = bench_microtraffic(1024, "features", max(seconds, 2.0), sample=False)
-    print(f"microtraffic roundabout features num_envs= 1024, bare step (one action reused, no "
-          f"sampling): {bare:12,.0f} agent-steps/s ({1024 * CARS / bare * 1e3:.2f} ms per step)")
+    if not args.loop_only:
+        bare = bench_microtraffic(1024, "features", max(seconds, 2.0), sample=False)
+        print(f"microtraffic roundabout features num_envs= 1024, bare step (one action reused, "
+              f"no sampling): {bare:12,.0f} agent-steps/s "
+              f"({1024 * CARS / bare * 1e3:.2f} ms per step)")
     print("main job's recipe (styled roundabout, 8 cars), lane-steps/s: env step alone | one "
           "training worker | ratio")
     for lanes in (1, 4, 16, 64):
@@ -309,6 +342,14 @@ def main() -> None:
         loop_rate = bench_training_loop(lanes, max(seconds * 3, 3.0))
         print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
               f"{loop_rate / env_rate:5.2f}  ({1e3 * lanes / env_rate:.2f} ms per env step)")
+    if args.raster_loop:
+        print("the same in raster mode (the paper's observation and net), agent-steps/s "
+              f"({CARS} cars per lane): env step alone | one training worker | ratio")
+        for lanes in (16, 64):
+            env_rate = bench_recipe_env(lanes, seconds, "raster") * CARS
+            loop_rate = bench_training_loop(lanes, max(seconds * 5, 5.0), "raster") * CARS
+            print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
+                  f"{loop_rate / env_rate:5.2f}")
     if args.no_peers:
         return
     hw = bench_highway(seconds * 2)

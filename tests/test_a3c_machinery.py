@@ -182,12 +182,62 @@ def test_checkpoint_with_pickled_objects_is_refused(tmp_path):
     ({"num_workers": 0}, "num_workers=0"),
     ({"optimizer": "sgd"}, "unknown optimiser 'sgd'"),
     ({"update": "sometimes"}, "update='sometimes'"),
+    ({"lr_schedule": "cosine"}, r"lr_schedule='cosine'; expected one of \['constant', 'linear'\]"),
     ({"total_frames": None, "max_seconds": None}, "no budget"),
 ])
 def test_bad_config_fails_before_any_process(kw, pattern):
     with pytest.raises(ValueError, match=pattern):
         A3C(cartpole, mlp_actor_critic, _config(**kw), progress=False)
     assert not multiprocessing.active_children()
+
+
+def test_linear_lr_schedule_anneals_to_zero_over_the_nearer_budget():
+    constant = A3CConfig(lr=1e-3, total_frames=1_000)
+    assert constant.lr_at(900, 1e6) == 1e-3
+    frames = A3CConfig(lr=1e-3, lr_schedule="linear", total_frames=1_000)
+    assert frames.lr_at(0, 1e6) == pytest.approx(1e-3)  # no time budget: frames only
+    assert frames.lr_at(250, 0.0) == pytest.approx(0.75e-3)
+    assert frames.lr_at(1_200, 0.0) == 0.0  # never negative past the budget
+    both = A3CConfig(lr=1e-3, lr_schedule="linear", total_frames=1_000, max_seconds=100.0)
+    assert both.lr_at(100, 60.0) == pytest.approx(0.4e-3)  # the clock is nearer its end
+    assert both.lr_at(800, 10.0) == pytest.approx(0.2e-3)  # the frames are
+
+
+def test_a_push_steps_the_global_nets_at_the_rate_it_is_given():
+    from types import SimpleNamespace
+
+    from microtraffic.a3c.links import SharedMemoryLink
+    from microtraffic.a3c.messages import Shared
+    from microtraffic.optim import make_shared_optimizer
+
+    env = cartpole()
+    global_, local = ActorCritic(*mlp_actor_critic(env)), ActorCritic(*mlp_actor_critic(env))
+    opt = make_shared_optimizer("adam", global_.parameters(), lr=1e-3)
+    ctx = multiprocessing.get_context("spawn")
+    shared = Shared({"": global_}, {"": opt}, ctx.Value("q", 0), ctx.Value("q", 0), None, None,
+                    None)
+    link = SharedMemoryLink(shared)
+    learner = SimpleNamespace(name="", local=local)
+    link.attach({"": learner})
+    for p in local.parameters():
+        p.grad = torch.ones_like(p)
+    before = [p.detach().clone() for p in global_.parameters()]
+    link.push([learner], 0.0)  # the schedule's end: statistics move, the weights do not
+    assert all(torch.equal(b, p) for b, p in zip(before, global_.parameters()))
+    link.push([learner], 0.01)  # Adam's first steps move every weight by about lr
+    moved = [(b - p.detach()).abs().max() for b, p in zip(before, global_.parameters())]
+    assert all(0.005 < float(m) < 0.02 for m in moved), moved
+    assert {g["lr"] for g in opt.param_groups} == {0.01}
+    assert shared.updates.value == 2
+
+
+def test_a_linear_schedule_trains_to_the_end_of_its_budget():
+    trainer = A3C(cartpole, mlp_actor_critic,
+                  _config(lr_schedule="linear", num_workers=1, total_frames=1_000),
+                  progress=False)
+    result = trainer.train()
+    assert result.frames >= 1_000 and result.updates > 0
+    assert trainer.config.to_dict()["lr_schedule"] == "linear"
 
 
 def test_unpicklable_factory_fails_before_any_process():

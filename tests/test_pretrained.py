@@ -62,11 +62,12 @@ def test_pretrained_drivers_mostly_arrive():
 
 
 # Measured on 8 roundabouts x 400 decisions (the recipe's env: 8 layouts drawn with the seed),
-# seeds 0-5 and 11 (the mode of the policy): learned positive 0.990-1.000, crashes 0-0.98 %
-# (0-4 of 392-428 ended), 390-426 arrived; the best constant action 0.720-0.854 positive with
-# 15-28 % crashes; IDM 0.993-1.000 positive, 0 crashes, 281-311 arrived. The smallest gap
-# between the learned and the best constant action: 0.136 (seed 3). Seed 11 here: 0.995,
-# 0.47 % crashes (the model shipped before: 1.000, 0 crashes on the built-in layout).
+# seeds 0-3 and 11 (the mode of the policy): learned positive 1.000, no crash (0 of 459-493
+# ended at every seed), 459-493 arrived; the best constant action 0.746-0.854 positive with
+# 15-25 % crashes; IDM 0.993-1.000 positive, 0 crashes, 281-311 arrived. The smallest gap
+# between the learned and the best constant action: 0.146 (seed 3). The model shipped before
+# (lr 0.001): 0.990-1.000 positive and 0-0.98 % crashes over seeds 0-5 and 11. The bounds
+# stay where that model put them.
 POSITIVE = 0.98
 MARGIN = 0.08
 MAX_CRASH = 0.015

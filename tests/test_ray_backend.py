@@ -202,7 +202,7 @@ def test_frames_travel_with_the_push_in_one_round_trip(monkeypatch):
     calls: list[str] = []
     state = {"frames": 100}
 
-    def push(grads, frames):
+    def push(grads, frames, lr):
         calls.append("push")
         state["frames"] += frames
         return {}, state["frames"], False
@@ -220,7 +220,7 @@ def test_frames_travel_with_the_push_in_one_round_trip(monkeypatch):
     link.attach({})  # asks for the weights and the (resumed) frame total once
     calls.clear()
     assert link.count_frames(40) == 140  # counted here until the push carries it
-    link.push([])
+    link.push([], 1e-3)
     assert calls == ["push"] and state["frames"] == 140
     # a segment, however long, that ends in a push costs no second call ...
     monkeypatch.setattr(ray_backend, "FRAME_SYNC", 0.0)

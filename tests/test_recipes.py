@@ -19,7 +19,7 @@ def test_the_shipped_roundabout_recipe_is_the_main_job():
         "draw": {"arms": [3, 5], "radius": [10.0, 25.0], "arm_length": [30.0, 60.0],
                  "angle_jitter": 15.0, "demand": [720.0, 1440.0]}}
     assert r["env"]["transforms"] == [["style", {}]]
-    assert r["a3c"] == {"num_workers": 2, "n_steps": 10, "gamma": 0.98, "seed": 0}
+    assert r["a3c"] == {"num_workers": 2, "n_steps": 10, "gamma": 0.98, "lr": 0.002, "seed": 0}
     assert r["budget"] == {"seconds": 240}
 
 

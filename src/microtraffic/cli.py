@@ -65,6 +65,7 @@ HYPER: dict[str, tuple[str, Any]] = {
     "n_steps": ("n_steps", 5),
     "gamma": ("gamma", 0.99),
     "lr": ("lr", 1e-3),
+    "lr_schedule": ("lr_schedule", "constant"),
     "optimizer": ("optimizer", "adam"),
     "max_grad_norm": ("max_grad_norm", 0.5),
     "entropy_coeff": ("entropy_coeff", 0.01),
@@ -107,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--n-steps", type=int, help="steps per segment before a push [5]")
     h.add_argument("--gamma", type=float, help="discount per decision [0.99]")
     h.add_argument("--lr", type=float, help="learning rate of the shared optimiser [1e-3]")
+    h.add_argument("--lr-schedule", choices=["constant", "linear"],
+                   help="linear: anneal the learning rate to 0 over the budget [constant]")
     h.add_argument("--optimizer", choices=("adam", "rmsprop"),
                    help="shared optimiser: adam or rmsprop (the A3C paper's) [adam]")
     h.add_argument("--max-grad-norm", type=float,

@@ -15,7 +15,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["SharedAdam", "SharedRMSprop", "make_shared_optimizer", "OPTIMIZERS"]
+__all__ = ["SharedAdam", "SharedRMSprop", "make_shared_optimizer", "set_lr", "OPTIMIZERS"]
 
 
 def _share_state(optimizer: torch.optim.Optimizer, init: dict[str, Any]) -> None:
@@ -95,3 +95,12 @@ def make_shared_optimizer(name: str, params: Iterable[torch.nn.Parameter], lr: f
             f"unknown optimiser {name!r}; expected one of {sorted(OPTIMIZERS)}"
         ) from None
     return cls(params, lr=lr, **kwargs)
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Set every parameter group's learning rate. A worker's copy of a shared optimiser keeps
+    its own ``param_groups`` (only the statistics are shared), so the rate of a step is set by
+    whoever takes it, just before (``A3CConfig.lr_at``); torch's schedulers count their own
+    steps, and no single process sees all of an asynchronous run's steps."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr

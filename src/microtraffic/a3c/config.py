@@ -10,6 +10,7 @@ from microtraffic.objectives.a3c_loss import CRITIC_COEFF, ENTROPY_COEFF, check_
 from microtraffic.optim import OPTIMIZERS
 
 UPDATE_MODES = ("n_steps", "episode")
+LR_SCHEDULES = ("constant", "linear")
 BACKENDS = ("local", "ray")
 # A3CConfig.paper(): Algorithm 4 to the letter, plus the A3C paper's shared RMSprop
 PAPER_PRESET: dict[str, Any] = dict(reduction="sum", critic_coeff=1.0, entropy_coeff=0.0,
@@ -24,6 +25,8 @@ class A3CConfig:
     the authors' Delayed A3C: a worker accumulates its gradients segment after segment and pushes
     them once every lane of its env has ended an episode (for a single lane: once per episode).
     The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
+    ``lr_schedule="linear"`` anneals the learning rate from ``lr`` to 0 over the budget, as the
+    A3C paper does (:meth:`lr_at`); ``"constant"`` keeps ``lr``.
     ``target_return`` stops the run early once the mean return of the last ``return_window``
     training episodes reaches it ("solved").
 
@@ -43,6 +46,7 @@ class A3CConfig:
     n_steps: int = 5
     gamma: float = 0.99
     lr: float = 1e-3
+    lr_schedule: Literal["constant", "linear"] = "constant"
     optimizer: str = "adam"
     optimizer_kwargs: dict[str, Any] = field(default_factory=dict)
     max_grad_norm: float | None = 0.5
@@ -75,6 +79,8 @@ class A3CConfig:
              f"n_steps={self.n_steps!r}; expected a positive integer")
         need(0.0 <= self.gamma <= 1.0, f"gamma={self.gamma!r}; expected a value in [0, 1]")
         need(self.lr > 0, f"lr={self.lr!r}; expected a positive learning rate")
+        need(self.lr_schedule in LR_SCHEDULES,
+             f"lr_schedule={self.lr_schedule!r}; expected one of {list(LR_SCHEDULES)}")
         need(self.optimizer in OPTIMIZERS,
              f"unknown optimiser {self.optimizer!r}; expected one of {sorted(OPTIMIZERS)}")
         need(self.max_grad_norm is None or self.max_grad_norm > 0,
@@ -101,6 +107,20 @@ class A3CConfig:
         need(self.ray_address is None or self.backend == "ray",
              f"ray_address={self.ray_address!r} needs backend='ray'")
         return self
+
+    def lr_at(self, frames: int, seconds: float) -> float:
+        """The learning rate once the run has counted ``frames`` (its total, a resumed run's
+        included) and run for ``seconds``: ``lr``, or with ``lr_schedule="linear"`` ``lr``
+        times the share of the budget left, whichever of the frame and time budgets is the
+        nearer to its end."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        spent = 0.0
+        if self.total_frames is not None:
+            spent = max(spent, frames / self.total_frames)
+        if self.max_seconds is not None:
+            spent = max(spent, seconds / self.max_seconds)
+        return self.lr * max(0.0, 1.0 - spent)
 
     @classmethod
     def paper(cls, **overrides: Any) -> A3CConfig:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Protocol
 
 from microtraffic.a3c.messages import Message, Shared
 from microtraffic.a3c.sync import WeightCopier, push_gradients
+from microtraffic.optim import set_lr
 
 if TYPE_CHECKING:
     from microtraffic.a3c.worker import _Learner
@@ -31,9 +32,10 @@ class GlobalLink(Protocol):
     def pull(self, learner: _Learner) -> None:
         """Copy the global weights of ``learner``'s group into its local nets (lines 7-8)."""
 
-    def push(self, ready: list[_Learner]) -> None:
+    def push(self, ready: list[_Learner], lr: float) -> None:
         """Apply each learner's local gradient to its group's global parameters with one step
-        of that group's optimiser, and count one update (lines 24-25)."""
+        of that group's optimiser at learning rate ``lr``, and count one update (lines
+        24-25)."""
 
     def count_frames(self, n: int) -> int:
         """Add ``n`` frames to the run's total; return the total."""
@@ -59,13 +61,14 @@ class SharedMemoryLink:
     def pull(self, learner: _Learner) -> None:
         self._copy[learner.name]()
 
-    def push(self, ready: list[_Learner]) -> None:
+    def push(self, ready: list[_Learner], lr: float) -> None:
         shared = self.shared
         # the counter moves with the optimiser steps, so a checkpoint taken under the lock sees
         # both at the same instant
         with shared.lock if shared.lock is not None else contextlib.nullcontext():
             for learner in ready:
                 push_gradients(learner.local, shared.global_nets[learner.name])
+                set_lr(shared.optimizers[learner.name], lr)
                 shared.optimizers[learner.name].step()
             with shared.updates.get_lock():
                 shared.updates.value += 1

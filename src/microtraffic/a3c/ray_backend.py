@@ -37,7 +37,7 @@ from tensordict import TensorDict
 from microtraffic.a3c.config import A3CConfig
 from microtraffic.a3c.messages import Message, Progress
 from microtraffic.a3c.sync import ActorCritic, as_learner_nets
-from microtraffic.optim import make_shared_optimizer
+from microtraffic.optim import make_shared_optimizer, set_lr
 
 if TYPE_CHECKING:
     from microtraffic.a3c.trainer import A3C
@@ -160,14 +160,16 @@ class _ServerState:
         self.starts: dict[int, int] = {}
         self._packed_weights = {k: FlatTensors(_leaves(net)) for k, net in self.nets.items()}
 
-    def push(self, grads: dict[str, PackedGrads],
-             frames: int) -> tuple[dict[str, list[torch.Tensor]], int, bool]:
-        """One optimiser step per group with the worker's gradients, and its frames counted;
-        the new weights, the frame total and whether to stop, back in the same reply."""
+    def push(self, grads: dict[str, PackedGrads], frames: int,
+             lr: float) -> tuple[dict[str, list[torch.Tensor]], int, bool]:
+        """One optimiser step per group with the worker's gradients at learning rate ``lr``,
+        and its frames counted; the new weights, the frame total and whether to stop, back in
+        the same reply."""
         for k, packed in grads.items():
             params = list(self.nets[k].parameters())
             for p, g in zip(params, unpack_grads(packed, params), strict=True):
                 p.grad = g
+            set_lr(self.optimizers[k], lr)
             self.optimizers[k].step()
         self.updates += 1
         self.frames += frames
@@ -222,10 +224,11 @@ class ParameterServerLink:
     def pull(self, learner: _Learner) -> None:
         self._targets[learner.name].unpack_into(self._weights[learner.name])
 
-    def push(self, ready: list[_Learner]) -> None:
+    def push(self, ready: list[_Learner], lr: float) -> None:
         ray = _ray()
-        grads = {lr.name: pack_grads(lr.params) for lr in ready}
-        weights, self._frames, self._stop = ray.get(self.server.push.remote(grads, self._unsent))
+        grads = {learner.name: pack_grads(learner.params) for learner in ready}
+        weights, self._frames, self._stop = ray.get(
+            self.server.push.remote(grads, self._unsent, lr))
         self._unsent = 0
         self._last_reply = time.monotonic()
         self._pushed = True

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import random
 import signal
+import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -134,6 +135,7 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
         link.attach(learners)
         for learner in learners.values():
             link.pull(learner)  # lines 7-8: start from the global weights
+        started = time.monotonic()  # the clock of a time budget's learning-rate schedule
         for segment in collector:  # lines 13-17: n steps on every lane, with the local policy
             for key, learner in learners.items():
                 losses = learner.accumulate(segment)  # lines 18-23
@@ -143,7 +145,8 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
             frames = link.count_frames(segment.numel())
             # lines 24-25 (every segment; Delayed A3C: once every lane has ended an episode)
             if config.update == "n_steps" or lane_ends.all_ended(segment):
-                _push(learners, config, link, tally)
+                lr = config.lr_at(frames, time.monotonic() - started)
+                _push(learners, config, link, tally, lr)
             if tally.due():
                 link.send(tally.flush())
             if (link.stopping() or stop_here()
@@ -159,7 +162,7 @@ def _learners(env: EnvBase, nets_factory: NetsFactory, config: A3CConfig) -> dic
 
 
 def _push(learners: dict[str, _Learner], config: A3CConfig, link: GlobalLink,
-          tally: ProgressTally) -> None:
+          tally: ProgressTally, lr: float) -> None:
     """Lines 24-25: each group's local gradient into its global nets, one optimiser step each,
     then lines 7-8 of the next segment. A non-finite gradient is never pushed."""
     ready = []
@@ -179,7 +182,7 @@ def _push(learners: dict[str, _Learner], config: A3CConfig, link: GlobalLink,
                 "global weights are unchanged. Check the env's rewards and observations."
             )
     if ready:
-        link.push(ready)
+        link.push(ready, lr)
         tally.add_update()
     for learner in learners.values():
         learner.reset_segment()
