@@ -248,10 +248,14 @@ def test_unpicklable_factory_fails_before_any_process():
 
 def test_reward_sum_reports_episode_returns():
     # CartPole pays 1 per step: an episode's return is its length, counted here independently
+    # seeded: an unseeded net may balance the pole for all 80 steps (the suite's earlier
+    # tests leave the global RNG wherever they leave it)
+    torch.manual_seed(0)
     env = TransformedEnv(cartpole(), RewardSum())
+    env.set_seed(0)
     batch = _batch(env, mlp_actor_critic(env)[0], steps=80)
     done = batch["next", "done"].squeeze(-1)  # [lanes, steps]
-    assert done.any()
+    assert done.sum() >= 4
     for lane in range(done.shape[0]):
         ends = done[lane].nonzero().flatten().tolist()
         starts = [0] + [e + 1 for e in ends[:-1]]

@@ -62,7 +62,7 @@ def test_pretrained_drivers_mostly_arrive():
 
 
 # Measured on 8 roundabouts x 400 decisions (the recipe's env: 8 layouts drawn with the seed),
-# seeds 0-3 and 11 (the mode of the policy): learned positive 1.000, no crash (0 of 459-493
+# seeds 0-4 and 11 (the mode of the policy): learned positive 1.000, no crash (0 of 459-493
 # ended at every seed), 459-493 arrived; the best constant action 0.746-0.854 positive with
 # 15-25 % crashes; IDM 0.993-1.000 positive, 0 crashes, 281-311 arrived. The smallest gap
 # between the learned and the best constant action: 0.146 (seed 3). The model shipped before
