@@ -104,18 +104,39 @@ one training worker         642     436
 ratio                       0.03    0.02
 ==========================  ======  ======
 
-A 16-lane segment (1,280 agent-steps) takes 1.9 s, and the convolutions are most of it. The
+A 16-lane segment (1,280 agent-steps) took 1.9 s, and the convolutions were most of it. The
 trunk (conv 16@8x8/4 -> conv 32@4x4/2 -> FC 256 on 7 x 84 x 84) is 4.2M multiply-adds per
 image; one core ran its forward over 1,280 images in 230 ms (23 G multiply-adds/s), forward
-and backward in 3.6x that. A training agent-step needs about nine forwards' worth: the
-policy's while collecting, the actor's and the critic's forward and backward in the loss
-(3.6 each) and the critic on the next step, 1.6 ms, which bounds a worker near 600
-agent-steps/s. cProfile of 9 segments (19 s of loop, after
-the env's one-off 14 s construction, 9.4 s of it precomputing the static layers): backward
-6.9 s, the convolutions' forward 3.8 s, the uint8-to-float conversions 4.0 s, the rest
-concatenation and the env. ``tune_allocator()`` in the worker cut a
-segment from 1.88 to 1.42 s (the float copies then reuse memory). The issue's 30k
-agent-steps/s through the loop is a GPU figure: 40x this worker's arithmetic.
+and backward in 3.6x that. A training agent-step needed about nine forwards' worth: the
+policy's while collecting, then in the loss (``A2CLoss`` calls actor and critic whole) the
+trunk for the values of the states and of the next states, and forward and backward (3.6
+each) for the critic's loss and for the actor's log-probabilities: 1.6 ms, which bounded a
+worker near 600 agent-steps/s. cProfile of 9 segments (19 s of loop, after the env's one-off
+14 s construction, 9.4 s of it precomputing the static layers): backward 6.9 s, the
+convolutions' forward 3.8 s, the uint8-to-float conversions 4.0 s, the rest concatenation and
+the env. ``tune_allocator()`` in the worker cut a segment from 1.88 to 1.42 s (the float
+copies then reuse memory).
+
+``A3CLoss`` now runs a trunk common to actor and critic once with gradients and once on the
+next states without, and gives ``A2CLoss`` only the heads (``share_common``): about 5.6
+forwards' worth per agent-step instead of 9. The raster rows print both, side by side in one
+run (the same command, idle machine, load average 1.3 at the start):
+
+==========================================  ======  ======
+lanes                                       16      64
+==========================================  ======  ======
+env step alone                              27,125  34,794
+one training worker, trunk once             1,158   907
+one training worker, whole nets (before)    664     435
+speed-up                                    1.74x   2.08x
+ratio to the env step                       0.04    0.03
+==========================================  ======  ======
+
+The issue's 30k agent-steps/s through the loop is a GPU figure: 26x this worker even with the
+trunk run once. The features rows of that run (with one more feature per vehicle, the needed
+braking behind the leader): env step 385 / 1,486 / 4,882 / 13,996 lane-steps/s at 1 / 4 / 16 /
+64 lanes, one training worker 245 / 928 / 2,962 / 7,333, ratios 0.64 / 0.62 / 0.61 / 0.52
+(target 0.7).
 
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
@@ -146,6 +167,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -211,19 +233,23 @@ def bench_recipe_env(lanes: int, seconds: float, obs_mode: str = "features") -> 
     return _rate(step, seconds)
 
 
-def bench_training_loop(lanes: int, seconds: float, obs_mode: str = "features") -> float:
+def bench_training_loop(lanes: int, seconds: float, obs_mode: str = "features",
+                        share_common: bool = True) -> float:
     """Lane-steps/s of one A3C worker's loop on the main job's recipe: the real worker code
     (``microtraffic.a3c.worker._loop``: collector, loss, backward, push, weight copy) run in
-    this process, timed after its first segments."""
+    this process, timed after its first segments. ``share_common=False`` gives the worker's
+    loss the whole networks (a trunk common to actor and critic then runs four times per
+    segment, as in ``A2CLoss``): the baseline of the raster rows."""
     import functools
 
     import torch.multiprocessing as mp
 
     from microtraffic import recipes
-    from microtraffic.a3c import A3C
+    from microtraffic.a3c import A3C, worker
     from microtraffic.a3c.links import SharedMemoryLink
     from microtraffic.a3c.messages import ProgressTally, Shared
     from microtraffic.a3c.worker import _loop
+    from microtraffic.objectives import A3CLoss
 
     recipe = recipes.load_recipe("roundabout")
     config = _config(recipe, lanes, seconds)
@@ -239,8 +265,16 @@ def bench_training_loop(lanes: int, seconds: float, obs_mode: str = "features") 
         marks.append((time.perf_counter(), shared.frames.value))
         return marks[-1][0] - marks[0][0] > seconds and len(marks) > 5
 
-    _loop(0, env_factory, recipes.nets_factory(recipe), config, SharedMemoryLink(shared),
-          ProgressTally(0, 1e9), stop_here)
+    class WorkerLoss(A3CLoss):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, share_common=share_common, **kwargs)
+
+    worker.A3CLoss = WorkerLoss  # type: ignore[misc]
+    try:
+        _loop(0, env_factory, recipes.nets_factory(recipe), config, SharedMemoryLink(shared),
+              ProgressTally(0, 1e9), stop_here)
+    finally:
+        worker.A3CLoss = A3CLoss  # type: ignore[misc]
     (t0, f0), (t1, f1) = marks[2], marks[-1]  # after the first segments (warm-up)
     return (f1 - f0) / (t1 - t0)
 
@@ -344,12 +378,15 @@ def main() -> None:
               f"{loop_rate / env_rate:5.2f}  ({1e3 * lanes / env_rate:.2f} ms per env step)")
     if args.raster_loop:
         print("the same in raster mode (the paper's observation and net), agent-steps/s "
-              f"({CARS} cars per lane): env step alone | one training worker | ratio")
+              f"({CARS} cars per lane): env step alone | one training worker | ratio | the "
+              "worker with the whole networks in the loss (the trunk four times) | speed-up")
         for lanes in (16, 64):
             env_rate = bench_recipe_env(lanes, seconds, "raster") * CARS
             loop_rate = bench_training_loop(lanes, max(seconds * 5, 5.0), "raster") * CARS
+            whole = bench_training_loop(lanes, max(seconds * 5, 5.0), "raster",
+                                        share_common=False) * CARS
             print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
-                  f"{loop_rate / env_rate:5.2f}")
+                  f"{loop_rate / env_rate:5.2f} | {whole:9,.0f} | {loop_rate / whole:5.2f}x")
     if args.no_peers:
         return
     hw = bench_highway(seconds * 2)

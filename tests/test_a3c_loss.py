@@ -8,11 +8,11 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.distributions import Categorical
-from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.modules import ActorValueOperator, ProbabilisticActor, ValueOperator
 from torchrl.objectives import ValueEstimators
 from torchrl.objectives.value import TD1Estimator
 
-from microtraffic.objectives import A3CLoss
+from microtraffic.objectives import A3CLoss, split_common
 
 GAMMA = 0.9
 N_ACT = 3
@@ -49,6 +49,17 @@ def _segment(n_agents: int | None = None):
     truncated[:, 3] = True
     action = torch.randint(N_ACT, (1, T, *agent))
     return obs, next_obs, reward, terminated, truncated, action
+
+
+def _segment_td() -> TensorDict:
+    """The segment of :func:`_segment` as a single-agent rollout tensordict."""
+    obs, next_obs, reward, terminated, truncated, action = _segment()
+    return TensorDict(
+        {"observation": obs, "action": action,
+         "next": {"observation": next_obs, "reward": reward,
+                  "done": terminated | truncated, "terminated": terminated}},
+        batch_size=[1, 5],
+    )
 
 
 def _returns(reward, terminated, truncated, v_next):
@@ -113,13 +124,7 @@ def test_single_agent_matches_algorithm_4(reduction, masked):
 
 def test_entropy_outputs_and_gradients_reach_both_nets():
     actor, critic = _nets()
-    obs, next_obs, reward, terminated, truncated, action = _segment()
-    td = TensorDict(
-        {"observation": obs, "action": action,
-         "next": {"observation": next_obs, "reward": reward,
-                  "done": terminated | truncated, "terminated": terminated}},
-        batch_size=[1, 5],
-    )
+    td = _segment_td()
     loss = A3CLoss(actor, critic, entropy_coeff=0.01)
     out = loss(td)
     assert {"loss_objective", "loss_critic", "loss_entropy", "entropy"} <= set(out.keys())
@@ -217,3 +222,51 @@ def test_configured_the_torchrl_way_keys_after_construction():
     default = A3CLoss(actor, critic, entropy_coeff=0.0, group=g)  # TorchRL's default discount
     assert default.value_estimator.gamma == pytest.approx(0.99)
     assert isinstance(default.value_estimator, TD1Estimator)
+
+
+def _shared_trunk_nets():
+    """TorchRL's ActorValueOperator: a trunk, a policy head and a value head."""
+    torch.manual_seed(0)
+    trunk = TensorDictModule(nn.Sequential(nn.Linear(2, 8), nn.Tanh()), in_keys=["observation"],
+                             out_keys=["hidden"])
+    policy_head = ProbabilisticActor(
+        TensorDictModule(nn.Linear(8, N_ACT), in_keys=["hidden"], out_keys=["logits"]),
+        in_keys={"logits": "logits"}, out_keys=["action"], distribution_class=Categorical,
+        return_log_prob=True)
+    value_head = ValueOperator(nn.Linear(8, 1), in_keys=["hidden"])
+    both = ActorValueOperator(trunk, policy_head, value_head)
+    return both.get_policy_operator(), both.get_value_operator(), trunk
+
+
+def test_a_shared_trunk_runs_once_per_segment_with_the_same_losses_and_gradients():
+    td = _segment_td()
+    results = {}
+    for share in (False, True):
+        actor, critic, trunk = _shared_trunk_nets()
+        calls: list[bool] = []
+        trunk.register_forward_hook(lambda *_, calls=calls: calls.append(torch.is_grad_enabled()))
+        loss = A3CLoss(actor, critic, entropy_coeff=0.01, share_common=share)
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+        out = loss(td.clone())
+        A3CLoss.total(out).backward()
+        grads = [p.grad.clone() for p in actor.parameters()] + [
+            p.grad.clone() for p in critic.module[1].parameters()]
+        results[share] = (out, grads, calls)
+    (out_a, grads_a, calls_a), (out_b, grads_b, calls_b) = results[False], results[True]
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(out_b[key], out_a[key])
+    for ga, gb in zip(grads_a, grads_b, strict=True):
+        torch.testing.assert_close(gb, ga)
+    # A2CLoss: the values of the states and next states (one call under vmap), the critic's
+    # loss, the actor's log-probabilities
+    assert len(calls_a) >= 3
+    assert calls_b == [True, False]  # once with gradients, once on the next states without
+
+
+def test_split_common_needs_the_same_first_module():
+    actor, critic, trunk = _shared_trunk_nets()
+    common, actor_head, critic_head = split_common(actor, critic)
+    assert common is trunk and "hidden" in actor_head.in_keys and "hidden" in critic_head.in_keys
+    other_actor, other_critic = _nets()
+    assert split_common(other_actor, other_critic) is None  # separate nets: nothing to share
+    assert split_common(actor, _shared_trunk_nets()[1]) is None  # equal, not the same module

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 from torchrl.collectors import Collector
+from torchrl.objectives import ValueEstimators
 
 from microtraffic.a3c import A3CConfig
 from microtraffic.a3c.worker import make_loss
@@ -70,3 +71,36 @@ def test_an_a3c_update_runs_on_the_device(device):
     opt.step()
     assert all(torch.isfinite(v).all() for v in out.values())
     assert any(not torch.equal(b, p) for b, p in zip(before, loss.parameters(), strict=True))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_raster_a3c_update_runs_the_shared_trunk_once_on_the_device(device):
+    """The paper's net through the worker's loss: the trunk runs once with gradients (and once
+    on the next states), and losses and gradients equal those of the whole networks."""
+    env = make("roundabout", num_envs=2, typologies={"car": 3}, obs_mode="raster", seed=0,
+               device=device)
+    actor, critic = raster_actor_critic(env)["car"]
+    actor, critic = actor.to(device), critic.to(device)
+    collector = Collector(env, actor, frames_per_batch=2 * 6, total_frames=2 * 6, device=device)
+    segment = next(iter(collector))
+    collector.shutdown()
+    assert make_loss(A3CConfig(total_frames=1), actor, critic, "car").common is actor.module[0]
+    trunk_calls = []
+    actor.module[0].register_forward_hook(lambda *_: trunk_calls.append(1))
+    results = []
+    for share in (False, True):
+        loss = A3CLoss(actor, critic, group="car", share_common=share)
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=0.98, deactivate_vmap=True)
+        trunk_calls.clear()
+        actor.zero_grad(set_to_none=True)
+        critic.zero_grad(set_to_none=True)
+        out = loss(segment.clone())
+        A3CLoss.total(out).backward()
+        params = {id(p): p for p in [*actor.parameters(), *critic.parameters()]}.values()
+        results.append((out, [p.grad.clone() for p in params], len(trunk_calls)))
+    (whole, grads_whole, calls_whole), (shared, grads_shared, calls_shared) = results
+    assert (calls_whole, calls_shared) == (4, 2)
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(shared[key], whole[key])
+    for gw, gs in zip(grads_whole, grads_shared, strict=True):
+        torch.testing.assert_close(gs, gw, rtol=1e-4, atol=1e-6)

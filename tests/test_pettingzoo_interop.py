@@ -14,6 +14,7 @@ from traffic_helpers import constant_driver
 
 from microtraffic.envs import make
 from microtraffic.envs.pettingzoo_face import make_pettingzoo
+from microtraffic.sim.features import num_features
 from microtraffic.transforms import VehicleReturns
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -40,7 +41,7 @@ def test_torchrl_pettingzoo_wrapper_round_trip():
     assert n == 8 * (horizon // 2 + 1)
     assert env.observation_spec["car", "mask"].shape == (n,)  # TorchRL: no trailing 1
     assert env.full_done_spec["car", "done"].shape == (n, 1)
-    assert env.observation_spec["car", "observation"].shape == (n, 36)
+    assert env.observation_spec["car", "observation"].shape == (n, num_features(4))
     assert set(env.observation_spec["car", "info"].keys()) == {
         "speed", "arrived", "crashed", "timed_out", "travel_time", "entry_gap"}
 

@@ -321,6 +321,24 @@ def test_damaged_checkpoints_are_one_line_errors(tmp_path, capsys):
     assert "do not fit" in capsys.readouterr().err
 
 
+def test_multi_agent_weights_of_another_observation_are_a_one_line_error():
+    """TorchRL's multi-agent nets keep their weights in a TensorDict, whose mismatch is a
+    ValueError per nesting level: the message names the sizes, in one line."""
+    from torchrl.modules import MultiAgentMLP
+
+    from microtraffic.a3c.checkpoint import load_nets
+
+    def net(n_in):
+        return MultiAgentMLP(n_agent_inputs=n_in, n_agent_outputs=3, n_agents=4,
+                             centralized=False, share_params=True, num_cells=[8])
+
+    with pytest.raises(ValueError) as err:
+        load_nets(net(6), net(5).state_dict(), "nets of 'car'")
+    message = str(err.value)
+    assert message.startswith("nets of 'car': the checkpoint's weights do not fit these nets")
+    assert "(6) must match the size of tensor b (5)" in message and "\n" not in message
+
+
 def test_an_unknown_or_missing_logger_is_refused_before_training(capsys, monkeypatch):
     with pytest.raises(SystemExit) as exit_:
         main(["train", "gym", "id=CartPole-v1", "--logger", "foo"])

@@ -265,7 +265,7 @@ def test_short_entry_lanes_use_the_route_map_for_spawn_clearance():
 
 
 def test_features_describe_the_conflict_ahead(net):
-    from microtraffic.sim.features import features
+    from microtraffic.sim.features import OWN_FEATURES, features
 
     a, b, k = yielding_merge(net)
     w = make_world(net, n=2, envs=1, density=0.0)
@@ -282,7 +282,7 @@ def test_features_describe_the_conflict_ahead(net):
     assert entering[2] == pytest.approx(12.0 / 50, abs=0.02)
     assert entering[3] == 1 and circulating[3] == 0  # who gives way at the next conflict
     # first neighbour of the entering car: the circulating one, 20 m from the point, priority
-    n0 = entering[8:15]
+    n0 = entering[OWN_FEATURES:OWN_FEATURES + 7]
     assert n0[0] == 1
     assert n0[1] == pytest.approx(20.0 / 50, abs=0.02)
     assert n0[2] == pytest.approx(0.8) and n0[3] == 1
@@ -290,8 +290,33 @@ def test_features_describe_the_conflict_ahead(net):
     # expected arrival times at the point (s / 10): the circulating car 20/8, the own 12/4
     assert n0[5] == pytest.approx(20.0 / 8.0 / 10, abs=0.005)
     assert n0[6] == pytest.approx(12.0 / 4.0 / 10, abs=0.005)
-    assert circulating[8 + 3] == 0  # seen from the ring, the entering car has no priority
-    assert circulating[8 + 5] == pytest.approx(12.0 / 4.0 / 10, abs=0.005)
+    assert circulating[OWN_FEATURES + 3] == 0  # seen from the ring, the entering car yields
+    assert circulating[OWN_FEATURES + 5] == pytest.approx(12.0 / 4.0 / 10, abs=0.005)
+
+
+def test_features_give_the_braking_needed_behind_the_leader(net):
+    """A follower closing on a slower leader on the same route: the needed deceleration to
+    stop behind it should it brake at 2 m/s^2, / 3; the leader, with nobody ahead, needs 0."""
+    from microtraffic.sim.features import LEADER_BRAKE, OWN_FEATURES, features, num_features
+
+    a, _, _ = yielding_merge(net)
+    w = make_world(net, n=2, envs=3, density=0.0)
+    w.reset(torch.zeros(3, dtype=torch.bool))
+    w.active[:] = True
+    w.route[:] = a
+    w.s[:] = torch.tensor([[12.0, 2.0], [30.0, 2.0], [6.5, 2.0]])  # leader, follower
+    w.v[:] = torch.tensor([[2.0, 6.0], [0.0, 8.0], [0.0, 8.0]])
+    w.interaction = w._interact()
+    gap = w.interaction.leader_gap[:, 1]
+    assert torch.isinf(w.interaction.leader_gap[:, 0]).all() and torch.isfinite(gap).all()
+    assert features(w).shape[-1] == num_features(4)  # an option: off by default
+    f = features(w, leader_braking=True)[..., OWN_FEATURES]
+    assert features(w, leader_braking=True).shape[-1] == num_features(4, True) == 9 + 7 * 4
+    room = gap + w.v[:, 0] ** 2 / (2 * LEADER_BRAKE)
+    expected = (w.v[:, 1] ** 2 / (2 * room.clamp_min(0.5)) / 3.0).clamp(0, 1)
+    torch.testing.assert_close(f[:, 1], expected)
+    assert (f[:, 0] == 0).all()  # no leader
+    assert 0 < f[1, 1] < f[0, 1] < 1 and f[2, 1] == 1  # nearer a slow leader: more braking
 
 
 def test_discrete_idm_picks_the_largest_action_within_the_tolerance():

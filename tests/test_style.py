@@ -19,7 +19,7 @@ def _env(**style):
 
 @pytest.fixture(scope="module")
 def rollout():
-    env = _env()
+    env = _env(weights={"slow": 0.05})  # the slow term priced, so its formula is checked
     torch.manual_seed(0)
     return env, env.rollout(250, break_when_any_done=False)
 
@@ -69,11 +69,16 @@ def test_reward_is_the_documented_formula(rollout):
     acted = r["car", "mask"][..., None]  # the vehicles that drove in the step
     speed = -((nxt["info", "speed"] - v_star).abs() / v_star).clamp(max=1.0)
     speed = torch.where(acted, speed, torch.zeros_like(speed))
-    w = DEFAULT_WEIGHTS
+    slow = -((v_star - nxt["info", "speed"]).clamp(min=0) / v_star).clamp(max=1.0)
+    slow = torch.where(acted, slow, torch.zeros_like(slow))
+    w = {**DEFAULT_WEIGHTS, "slow": 0.05}
     expected = (w["goal"] * t["goal"] + w["crash"] * t["crash"]
                 + (1 - a) * (w["danger"] * t["danger"]
                              + w["yield_violation"] * t["yield_violation"])
-                + w["indecision"] * t["indecision"] + w["speed"] * speed)
+                + w["indecision"] * t["indecision"] + w["speed"] * speed
+                + a * w["slow"] * slow)
+    torch.testing.assert_close(t["slow"], slow)
+    assert (slow < 0).any()  # the rollout did exercise the slow term
     torch.testing.assert_close(nxt["reward"], expected)
     assert (nxt["reward"][~acted] == 0).all()
     assert t["crash"].abs().sum() > 0  # the rollout did exercise a crash term

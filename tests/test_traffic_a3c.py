@@ -15,6 +15,7 @@ from microtraffic.envs import make
 from microtraffic.eval import traffic_metrics
 from microtraffic.eval.sweep import check_sweep
 from microtraffic.nets import raster_actor_critic, traffic_actor_critic
+from microtraffic.objectives import split_common
 
 
 def test_raster_net_is_the_papers():
@@ -26,7 +27,8 @@ def test_raster_net_is_the_papers():
     linears = [m.out_features for m in actor.modules() if isinstance(m, torch.nn.Linear)]
     assert linears == [256, 20, 20, 10, 3]
     shared = {id(p) for p in actor.parameters()} & {id(p) for p in critic.parameters()}
-    assert len(shared) == len(list(actor.module[0].module[0].parameters()))  # one trunk
+    assert len(shared) == len(list(actor.module[0].parameters()))  # one trunk
+    assert split_common(actor, critic)[0] is actor.module[0]  # which A3CLoss runs once
     td = env.reset()
     actor(td)
     critic(td)

@@ -12,6 +12,7 @@ from microtraffic.agents import CAR, IDMParams, IDMPolicy, Typology, idm_accel
 from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS
 from microtraffic.envs.traffic import TrafficEnv, make_roundabout
 from microtraffic.sim import VehicleParams
+from microtraffic.sim.features import OWN_FEATURES, num_features
 
 
 @pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
@@ -194,6 +195,37 @@ def test_per_agent_target_speed_changes_the_speed_term():
     v = out["info", "speed"][m]
     expected = -((v - 5.0).abs() / 5.0).clamp_max(1.0)
     torch.testing.assert_close(out["reward_terms", "speed"][m], expected)
+
+
+def test_slow_term_counts_only_the_shortfall_below_the_target_speed():
+    env = envs.make("roundabout", num_envs=2, seed=4)
+    td = env.reset()
+    td.set(("car", "action"), torch.ones(2, 8, dtype=torch.long))
+    target = torch.tensor([0.5, 20.0]).repeat(2, 4)[..., None]  # below, above every speed
+    td.set(("car", "target_speed"), target)
+    out = env.step(td.clone())["next", "car"]
+    m = out["mask"]
+    v, tgt = out["info", "speed"][m], target[m]
+    slow, speed = out["reward_terms", "slow"][m], out["reward_terms", "speed"][m]
+    torch.testing.assert_close(slow, -((tgt - v).clamp_min(0) / tgt).clamp_max(1.0))
+    fast = v > tgt
+    assert fast.any() and (~fast).any()  # both sides of the target were exercised
+    assert (slow[fast] == 0).all() and (speed[fast] < 0).all()
+    torch.testing.assert_close(slow[~fast], speed[~fast])
+    assert (out["reward_terms", "slow"][~m] == 0).all()  # empty slots earn nothing
+    assert NEUTRAL_WEIGHTS["slow"] == 0  # priced only where a style or the env's weights say
+
+
+def test_leader_braking_adds_one_feature_and_is_refused_without_features():
+    env = envs.make("roundabout", num_envs=2, seed=0, leader_braking=True)
+    check_env_specs(env)
+    td = env.rollout(150, break_when_any_done=False)  # 30 s: queues and followers form
+    obs = td["car", "observation"]
+    assert obs.shape[-1] == num_features(4, leader_braking=True) == num_features(4) + 1
+    needed = obs[..., OWN_FEATURES]
+    assert ((needed >= 0) & (needed <= 1)).all() and needed.max() > 0
+    with pytest.raises(ValueError, match="leader_braking=True is a feature; obs_mode='raster'"):
+        envs.make("roundabout", obs_mode="raster", leader_braking=True)
 
 
 def test_world_horizon_truncates_the_root():

@@ -13,6 +13,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from microtraffic import envs
 from microtraffic.envs.pettingzoo_face import make_pettingzoo
+from microtraffic.sim.features import num_features
 
 INFO_KEYS = {"speed", "arrived", "crashed", "timed_out", "travel_time", "entry_gap"}
 
@@ -125,7 +126,7 @@ def test_reset_answers_every_possible_agent_but_lists_the_live_ones():
     assert set(obs) == set(infos) == set(env.agents) and 0 < len(env.agents) <= 8
     absent = next(a for a in env.possible_agents if a not in env.agents)
     assert absent not in obs
-    assert np.array_equal(obs[absent], np.zeros(36, np.float32))
+    assert np.array_equal(obs[absent], np.zeros(num_features(4), np.float32))
     assert infos[absent] == {"speed": 0.0, "arrived": False, "crashed": False,
                              "timed_out": False, "travel_time": 0.0, "entry_gap": math.inf}
     with pytest.raises(KeyError):
@@ -196,11 +197,12 @@ def test_slots_pass_through_supersuit_vector_wrappers():
     venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(par), 2, num_cpus=0,
                                  base_class="gymnasium")
     obs, _ = venv.reset(seed=0)
-    assert obs.shape == (16, 36) and venv.num_envs == 16
+    assert obs.shape == (16, num_features(4)) and venv.num_envs == 16
     dones = world_resets = 0
     for t in range(1, 251):
         obs, rew, term, trunc, infos = venv.step(np.full(16, 2))
-        assert obs.shape == (16, 36) and rew.shape == term.shape == trunc.shape == (16,)
+        assert obs.shape == (16, num_features(4))
+        assert rew.shape == term.shape == trunc.shape == (16,)
         if (term | trunc).all():
             world_resets += 1  # the horizon: every slot truncated, both worlds reset
             assert t % 100 == 0 and all("terminal_observation" in i for i in infos)

@@ -178,18 +178,19 @@ def raster_actor_critic(
     share_params: bool = True,
     pixels_key: str = "pixels",
     observation_key: str = "observation",
-) -> dict[str, tuple[ProbabilisticActor, TensorDictModule]]:
+) -> dict[str, tuple[TensorDictModule, TensorDictModule]]:
     """The network of the authors' AAMAS 2019 paper, per agent group, from TorchRL modules.
 
     Raster branch: conv 16@8x8 stride 4 -> conv 32@4x4 stride 2 -> FC 256 (``MultiAgentConvNet``
     + ``MultiAgentMLP``); numeric branch: FC 20 -> FC 20; both concatenated, then FC 10 -> the
     action logits (actor) and FC 10 -> the state value (critic). The two branches form a trunk
-    shared by actor and critic, as the paper's single network with two heads.
+    shared by actor and critic, as the paper's single network with two heads (TorchRL's
+    ``ActorValueOperator``; the actor and critic returned are its policy and value operators).
     """
     from tensordict.nn import TensorDictSequential
-    from torchrl.modules import MultiAgentConvNet, MultiAgentMLP
+    from torchrl.modules import ActorValueOperator, MultiAgentConvNet, MultiAgentMLP
 
-    nets: dict[str, tuple[ProbabilisticActor, TensorDictModule]] = {}
+    nets: dict[str, tuple[TensorDictModule, TensorDictModule]] = {}
     for group in agent_groups(env):
         spec = env.observation_spec[group]
         if pixels_key not in spec.keys():
@@ -223,12 +224,9 @@ def raster_actor_critic(
             TensorDictModule(_Concat(), in_keys=[k("raster_features"), k("numeric_features")],
                              out_keys=[k("features")]),
         )
-        actor = ProbabilisticActor(
-            TensorDictSequential(
-                trunk,
-                TensorDictModule(ma_mlp(256 + 20, action_spec.space.n, (10,)),
-                                 in_keys=[k("features")], out_keys=[k("logits")]),
-            ),
+        policy_head = ProbabilisticActor(
+            TensorDictModule(ma_mlp(256 + 20, action_spec.space.n, (10,)),
+                             in_keys=[k("features")], out_keys=[k("logits")]),
             in_keys={"logits": k("logits")},
             out_keys=[k("action")],
             spec=action_spec,
@@ -236,11 +234,12 @@ def raster_actor_critic(
             else torch.distributions.Categorical,
             return_log_prob=True,
         )
-        critic = TensorDictSequential(
-            trunk,
-            TensorDictModule(ma_mlp(256 + 20, 1, (10,)), in_keys=[k("features")],
-                             out_keys=[k("state_value")]),
-        )
+        value_head = TensorDictModule(ma_mlp(256 + 20, 1, (10,)), in_keys=[k("features")],
+                                      out_keys=[k("state_value")])
+        # TorchRL's operator for a common trunk with two heads: the actor and the critic it
+        # hands out both begin with the same trunk, which A3CLoss then runs once per segment
+        both = ActorValueOperator(trunk, policy_head, value_head)
+        actor, critic = both.get_policy_operator(), both.get_value_operator()
         nets[group] = (actor, critic)
     return nets
 
@@ -249,7 +248,7 @@ def traffic_actor_critic(
     env: EnvBase,
     share_params: bool = True,
     hidden: Sequence[int] = (64, 64),
-) -> dict[str, tuple[ProbabilisticActor, TensorDictModule]]:
+) -> dict[str, tuple[TensorDictModule, TensorDictModule]]:
     """The default nets of a traffic env: the paper's raster net in raster mode, else an MLP."""
     groups = agent_groups(env)
     if groups and "pixels" in env.observation_spec[groups[0]].keys():

@@ -92,11 +92,18 @@ def load_nets(module: nn.Module, state: Mapping[str, Any], where: str) -> None:
     """``module.load_state_dict(state)`` with a one-line error when they do not fit."""
     try:
         module.load_state_dict(state)
-    except RuntimeError as err:
-        lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
-        detail = lines[1] if len(lines) > 1 else (lines[0] if lines else "")
+    except (RuntimeError, ValueError) as err:
+        # torch raises a RuntimeError with the mismatch on its second line; TorchRL's
+        # multi-agent nets (parameters in a TensorDict) a ValueError per level, whose first
+        # cause says which sizes differ
+        root: BaseException = err
+        while root.__cause__ is not None:
+            root = root.__cause__
+        lines = [ln.strip() for ln in str(root).splitlines() if ln.strip()]
+        detail = lines[1] if root is err and len(lines) > 1 else (lines[0] if lines else "")
         raise ValueError(f"{where}: the checkpoint's weights do not fit these nets "
-                         f"({detail[:300]})") from None
+                         f"({detail[:300]}); was it trained on an env with other "
+                         "observations?") from None
 
 
 def export_policy(source: str | os.PathLike[str], target: str | os.PathLike[str]) -> Path:

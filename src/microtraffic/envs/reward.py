@@ -11,7 +11,10 @@ signed terms, so the reward is a weighted sum with non-negative weights:
   priority vehicle would need to brake harder than ``violation_brake`` m/s^2 to stop before it;
 * ``indecision``: -1 per step standing still with the way clear;
 * ``speed``: ``-min(|v - v_target| / v_target, 1)`` for a vehicle that drove in the step, with
-  ``v_target`` its target speed (the typology's cruise speed unless a style sets it).
+  ``v_target`` its target speed (the typology's cruise speed unless a style sets it);
+* ``slow``: ``-min(max(v_target - v, 0) / v_target, 1)``, the same measure counted only below the
+  target: a weight on it makes lost time cost more than speeding (neutral weight 0; the driving
+  style raises it with aggressiveness).
 
 :func:`combine` is the only place where terms and weights meet. Weights are the env's
 (``reward_weights``, default :data:`NEUTRAL_WEIGHTS`), or per vehicle where an input carries
@@ -31,7 +34,7 @@ from microtraffic.sim.world import StepOutput
 __all__ = ["REWARD_TERMS", "NEUTRAL_WEIGHTS", "MIN_TARGET_SPEED", "reward_terms", "combine"]
 
 REWARD_TERMS: tuple[str, ...] = ("goal", "crash", "danger", "yield_violation", "indecision",
-                                 "speed")
+                                 "speed", "slow")
 NEUTRAL_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
@@ -39,6 +42,7 @@ NEUTRAL_WEIGHTS: dict[str, float] = {
     "yield_violation": 0.05,
     "indecision": 0.01,
     "speed": 0.01,
+    "slow": 0.0,
 }
 MIN_TARGET_SPEED = 0.1  # m/s: floor of the target speed in the speed term's denominator
 
@@ -47,13 +51,16 @@ def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor) -> dict[s
     """The signed terms ``[E, N]`` of a step (see the module docstring)."""
     target = target_speed.clamp_min(MIN_TARGET_SPEED)
     off_target = -((speed - target).abs() / target).clamp_max(1.0)
+    below_target = -((target - speed).clamp_min(0.0) / target).clamp_max(1.0)
+    zeros = torch.zeros_like(off_target)
     return {
         "goal": out.arrived.float(),
         "crash": -out.crashed.float(),
         "danger": -out.danger.float(),
         "yield_violation": -out.yield_violation.float(),
         "indecision": -out.standing.float(),
-        "speed": torch.where(out.acted, off_target, torch.zeros_like(off_target)),
+        "speed": torch.where(out.acted, off_target, zeros),
+        "slow": torch.where(out.acted, below_target, zeros),
     }
 
 

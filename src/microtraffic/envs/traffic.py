@@ -88,7 +88,9 @@ class TrafficEnv(EnvBase):
     ``background`` slots are driven by IDM (``background_driver``), or, given
     ``background_policy`` (a checkpoint path or ``"pretrained"``), by that frozen learned policy
     with the fixed ``background_style``: passive agents, which act but are no agents of the
-    env and so send no updates (:mod:`microtraffic.envs.passive`).
+    env and so send no updates (:mod:`microtraffic.envs.passive`). ``leader_braking`` adds one
+    feature per vehicle, the braking it needs behind its leader
+    (:func:`~microtraffic.sim.features.braking_to_leader`; features mode only).
     """
 
     def __init__(
@@ -108,6 +110,7 @@ class TrafficEnv(EnvBase):
         reward_weights: Mapping[str, float] | None = None,
         max_steps: int | None = None,
         neighbours: int = 4,
+        leader_braking: bool = False,
         raster_size: int = 84,
         raster_extent: float = 50.0,
         raster_frames: int = 4,
@@ -118,6 +121,9 @@ class TrafficEnv(EnvBase):
     ) -> None:
         if obs_mode not in OBS_MODES:
             raise ValueError(f"unknown obs_mode {obs_mode!r}; expected one of {list(OBS_MODES)}")
+        if leader_braking and obs_mode != "features":
+            raise ValueError(f"leader_braking=True is a feature; obs_mode={obs_mode!r} has "
+                             "none (use obs_mode='features')")
         if action_mode not in ACTION_MODES:
             raise ValueError(
                 f"unknown action_mode {action_mode!r}; expected one of {list(ACTION_MODES)}"
@@ -144,6 +150,7 @@ class TrafficEnv(EnvBase):
         self.obs_mode, self.action_mode = obs_mode, action_mode
         self.max_steps = max_steps
         self.neighbours = int(neighbours)
+        self.leader_braking = bool(leader_braking)
         self.reward_weights = weights
         self.background_driver = background_driver or IDMParams()
         # passive agents: background slots driven by a frozen learned policy instead of IDM
@@ -204,7 +211,8 @@ class TrafficEnv(EnvBase):
         for g in self.groups:
             n = self.group_slices[g].stop - self.group_slices[g].start
             shp = (E, n)
-            f = RASTER_NUMERIC if self.obs_mode == "raster" else num_features(self.neighbours)
+            f = (RASTER_NUMERIC if self.obs_mode == "raster"
+                 else num_features(self.neighbours, self.leader_braking))
             entries: dict[str, Any] = {
                 "observation": Unbounded((E, n, f), dtype=torch.float32, device=dev),
                 "mask": Categorical(2, shp, dtype=torch.bool, device=dev),
@@ -337,7 +345,7 @@ class TrafficEnv(EnvBase):
                 accel[:, bg] = ia[:, bg]
             else:
                 feats = self._features if self._features is not None else features(
-                    w, self.neighbours)
+                    w, self.neighbours, leader_braking=self.leader_braking)
                 accel[:, bg] = self.background_policy.accelerations(feats[:, bg],
                                                                     w.active[:, bg])
         return accel
@@ -396,7 +404,8 @@ class TrafficEnv(EnvBase):
         # its end is masked unless a new vehicle spawned there.
         present, valid = w.active, w.alive()
         if self.obs_mode == "features":
-            obs = self._features = features(w, self.neighbours)
+            obs = self._features = features(w, self.neighbours,
+                                            leader_braking=self.leader_braking)
             pixels = None
         else:
             obs = numeric(w)

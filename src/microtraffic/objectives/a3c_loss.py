@@ -18,8 +18,13 @@ number of valid entries.
 
 What :class:`torchrl.objectives.A2CLoss` lacks and this class adds: TD(1) and a squared-error
 critic as defaults, a per-agent validity mask (an empty vehicle slot contributes nothing, not
-even to the denominator of the mean), and team-level ``done``/``terminated`` flags broadcast to
-the agent dimension of a group (VMAS and similar envs emit one flag per environment).
+even to the denominator of the mean), team-level ``done``/``terminated`` flags broadcast to
+the agent dimension of a group (VMAS and similar envs emit one flag per environment), and a
+trunk common to actor and critic run once per segment. ``A2CLoss`` calls the actor and the
+critic as whole networks, so a shared trunk (the paper's raster network) would run four times
+(values of the states and next states, the critic's loss, the actor's log-probabilities);
+TorchRL's remedy is to give the loss only the heads, as done here when actor and critic begin
+with the same module (``ActorValueOperator.get_policy_operator()`` / ``get_value_operator()``).
 """
 
 from __future__ import annotations
@@ -28,13 +33,14 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
+from torchrl.modules.tensordict_module.probabilistic import SafeProbabilisticTensorDictSequential
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.utils import ValueEstimators
 
-__all__ = ["A3CLoss", "check_loss_options", "ENTROPY_COEFF", "CRITIC_COEFF", "REDUCTIONS",
-           "CRITIC_LOSSES"]
+__all__ = ["A3CLoss", "split_common", "check_loss_options", "ENTROPY_COEFF", "CRITIC_COEFF",
+           "REDUCTIONS", "CRITIC_LOSSES"]
 
 # The defaults, defined once (A3CConfig and the CLI read them from here). Algorithm 4 weighs
 # the two losses equally and has no entropy term: A3CConfig.paper() is that; these are the
@@ -65,6 +71,27 @@ def check_loss_options(*, entropy_coeff: float, critic_coeff: float, loss_critic
         raise ValueError(f"critic_coeff={critic_coeff!r}; expected >= 0")
 
 
+_Parts = tuple[TensorDictModuleBase, TensorDictModuleBase, TensorDictModuleBase]
+
+
+def split_common(actor: TensorDictModuleBase, critic: TensorDictModuleBase) -> _Parts | None:
+    """``(common trunk, actor head, critic head)`` when actor and critic are sequences that
+    begin with the same module, else ``None``. The heads hold the same modules (and so the same
+    parameters) as the whole networks."""
+    if not (isinstance(actor, TensorDictSequential) and isinstance(critic, TensorDictSequential)):
+        return None
+    if len(actor.module) < 3 or len(critic.module) < 2 or actor.module[0] is not critic.module[0]:
+        return None
+    if isinstance(actor, SafeProbabilisticTensorDictSequential):
+        actor_head: TensorDictModuleBase = SafeProbabilisticTensorDictSequential(
+            *actor.module[1:])
+    else:
+        return None  # the loss needs the actor's distribution: a probabilistic sequence
+    rest = list(critic.module[1:])
+    critic_head = rest[0] if len(rest) == 1 else TensorDictSequential(*rest)
+    return actor.module[0], actor_head, critic_head
+
+
 class A3CLoss(A2CLoss):
     """Advantage actor-critic loss over one n-step segment, as Algorithm 4 accumulates it.
 
@@ -82,6 +109,10 @@ class A3CLoss(A2CLoss):
             defaults to ``(group, "mask")``.
         mask_key: key of a boolean validity mask, e.g. ``("car", "mask")``; masked entries
             contribute nothing. ``None`` uses TorchRL's automatic masks only.
+        share_common: when actor and critic begin with the same module (:func:`split_common`),
+            run it once per segment with gradients and once on the next states without, and
+            give ``A2CLoss`` only the heads. The losses and gradients are the same; ``False``
+            (or an ``advantage_norm``) runs the whole networks, as ``A2CLoss`` does.
         **kwargs: forwarded to :class:`~torchrl.objectives.A2CLoss` (``separate_losses``,
             ``functional``, ``clip_value``, ``advantage_norm``, ...).
 
@@ -112,11 +143,19 @@ class A3CLoss(A2CLoss):
         reduction: str = "mean",
         group: str | None = None,
         mask_key: NestedKey | None = None,
+        share_common: bool = True,
         **kwargs: Any,
     ) -> None:
         check_loss_options(entropy_coeff=entropy_coeff, critic_coeff=critic_coeff,
                            loss_critic_type=loss_critic_type, reduction=reduction)
         kwargs.setdefault("functional", False)
+        # advantage_norm updates its statistics only where A2CLoss estimates the advantage
+        # itself, so with it the whole networks run
+        share_common = share_common and kwargs.get("advantage_norm") is None
+        parts = split_common(actor_network, critic_network) if share_common else None
+        common = None
+        if parts is not None:
+            common, actor_network, critic_network = parts
         super().__init__(
             actor_network,
             critic_network,
@@ -133,6 +172,7 @@ class A3CLoss(A2CLoss):
                 mask_key = (group, "mask")
         if mask_key is not None:
             self.loss_mask_key = mask_key
+        self.common = common
 
     def _broadcast_done(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Copy team-level done flags to a group's per-agent keys when only the former exist."""
@@ -154,6 +194,18 @@ class A3CLoss(A2CLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # type: ignore[override]
         """Compute ``loss_objective``, ``loss_critic``, ``loss_entropy`` and ``entropy``."""
         tensordict = self._broadcast_done(tensordict.copy())
+        if self.common is not None:
+            self.common(tensordict)  # with gradients: both heads' losses reach it, one backward
+            if self.tensor_keys.advantage not in tensordict.keys(True):
+                with torch.no_grad():  # the next states' features, for V(s') in the targets
+                    self.common(tensordict.get("next"))
+                # the advantage is a constant of the policy gradient (line 21): estimated on
+                # detached features (TorchRL's estimators keep the gradient of their inputs),
+                # or it would reach the trunk through them
+                estimated = self.value_estimator(tensordict.detach())
+                keys = self.tensor_keys
+                for key in (keys.advantage, keys.value_target, keys.value):
+                    tensordict.set(key, estimated.get(key))
         return super().forward(tensordict)
 
     @staticmethod

@@ -1,10 +1,13 @@
 """Compact feature observation, for fast CPU training.
 
-Per vehicle, ``8 + 7 * k`` floats, each roughly in [-1, 1]:
+Per vehicle, ``8 + 7 * k`` floats (``9 + 7 * k`` with ``leader_braking``), each roughly in
+[-1, 1]:
 
 * own: speed / ``v_ref``, last acceleration / 3, distance to the next conflict point / ``d_ref``
   (1 if none), whether it gives way there, gap to the leader / ``d_ref`` (1 if none), leader
-  speed / ``v_ref``, distance to goal / 100, elapsed time / time limit;
+  speed / ``v_ref``, distance to goal / 100, elapsed time / time limit, and with
+  ``leader_braking`` the braking it needs to stop behind its leader should the leader brake at
+  ``LEADER_BRAKE``, / 3 (in [0, 1], 0 without a leader);
 * the ``k`` nearest vehicles (by their distance to the shared conflict point) on routes that
   conflict with the own route ahead: present flag, their distance to that point / ``d_ref``,
   their speed / ``v_ref``, whether the own vehicle gives way to them there, the own distance to
@@ -12,7 +15,11 @@ Per vehicle, ``8 + 7 * k`` floats, each roughly in [-1, 1]:
 
 The two times make right of way a linear question for the policy (does the other one arrive
 about when I do?); without them, a learned driver had to divide distances by speeds and kept
-merging into priority vehicles that arrived at the same moment.
+merging into priority vehicles that arrived at the same moment. The needed braking does the
+same for the leader: ``v^2 / (2 (gap + v_l^2 / (2 b_l)))`` is a ratio of squares that the policy
+otherwise has to learn, and most crashes of learned drivers were rear-end ones, into a queue
+at a give-way line. It is an option (off by default, so the shipped model's 36 features stay
+what they are): docs/pretrained.md's ladder has what it changed.
 """
 
 from __future__ import annotations
@@ -30,6 +37,8 @@ OWN_STATE = ("speed", "accel", "remaining", "age")
 V_REF = 10.0  # m/s
 A_REF = 3.0  # m/s^2
 REMAINING_REF = 100.0  # m
+LEADER_BRAKE = 2.0  # m/s^2: the leader's assumed braking (the built-in car's hardest action)
+MIN_STOP_ROOM = 0.5  # m: the room to stop in is at least this (needed braking stays finite)
 
 
 def own_state(world: World, v_ref: float = V_REF) -> dict[str, Tensor]:
@@ -51,9 +60,18 @@ def numeric(world: World) -> Tensor:
     return torch.where(world.active[..., None], out, torch.zeros_like(out))
 
 
-def num_features(k: int) -> int:
+def braking_to_leader(v: Tensor, leader_gap: Tensor, leader_speed: Tensor) -> Tensor:
+    """The constant deceleration (m/s^2) that stops a vehicle at speed ``v`` behind a leader
+    ``leader_gap`` m ahead which brakes at ``LEADER_BRAKE`` from ``leader_speed``; 0 without a
+    leader (infinite gap)."""
+    room = leader_gap + leader_speed.square() / (2 * LEADER_BRAKE)
+    needed = v.square() / (2 * room.clamp_min(MIN_STOP_ROOM))
+    return torch.where(torch.isinf(leader_gap), torch.zeros_like(needed), needed)
+
+
+def num_features(k: int, leader_braking: bool = False) -> int:
     """Length of the feature vector with ``k`` neighbours."""
-    return OWN_FEATURES + PER_NEIGHBOUR * k
+    return OWN_FEATURES + int(leader_braking) + PER_NEIGHBOUR * k
 
 
 def _time_to(dist: Tensor, speed: Tensor, t_ref: float) -> Tensor:
@@ -62,8 +80,9 @@ def _time_to(dist: Tensor, speed: Tensor, t_ref: float) -> Tensor:
 
 
 def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0,
-             t_ref: float = 10.0) -> Tensor:
-    """Feature observation ``[E, N, 8 + 7 k]`` (zeros for empty slots)."""
+             t_ref: float = 10.0, leader_braking: bool = False) -> Tensor:
+    """Feature observation ``[E, N, num_features(k, leader_braking)]`` (zeros for empty
+    slots)."""
     it = world.interaction
     E, N = world.E, world.N
     # next conflict point ahead on the own route (static: from the route's own table)
@@ -89,6 +108,9 @@ def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0
         state["remaining"],
         state["age"],
     ]
+    if leader_braking:
+        needed = braking_to_leader(world.v, it.leader_gap, it.leader_speed)
+        own.append((needed / A_REF).clamp(0.0, 1.0))
     # neighbours: for each j, the conflict with the smallest own distance
     if d_pt.shape[-1] == 1:
 

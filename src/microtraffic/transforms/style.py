@@ -8,10 +8,12 @@ rewarded for its own personality:
 
     reward = w_goal * goal + w_crash * crash
              + (1 - aggressiveness) * (w_danger * danger + w_yield * yield_violation)
-             + w_indecision * indecision + w_speed * speed
+             + w_indecision * indecision + w_speed * speed + aggressiveness * w_slow * slow
 
-where the env's ``speed`` term, ``-min(|v - v_target| / v_target, 1)``, is measured against the
-vehicle's own ``target_speed``. The transform writes ``(group, "reward_weights", term)`` and
+where the env's ``speed`` term, ``-min(|v - v_target| / v_target, 1)``, and its ``slow`` term
+(the same, counted only below the target) are measured against the vehicle's own
+``target_speed``: with ``w_slow > 0`` a hurried driver loses more by waiting than a calm one,
+while speeding costs both the same. The transform writes ``(group, "reward_weights", term)`` and
 ``(group, "target_speed")`` ``[E, n, 1]`` into every output; TorchRL carries them to the next
 step's input, where the env reads them: the reward is still built once, by the env.
 
@@ -56,9 +58,11 @@ DEFAULT_WEIGHTS: dict[str, float] = {
     "yield_violation": 0.1,
     "indecision": 0.01,
     "speed": 0.02,
+    "slow": 0.0,
 }
-# the terms whose weight falls as aggressiveness rises
+# the terms whose weight falls as aggressiveness rises, and those whose weight rises with it
 CAUTION_TERMS = ("danger", "yield_violation")
+HURRY_TERMS = ("slow",)
 
 
 def _check_key(key: str, what: str) -> None:
@@ -141,7 +145,8 @@ class DrivingStyle(PerVehicleTransform):
         for i, key in enumerate(STYLE_KEYS):
             td.set((group, "style", key), values[..., i : i + 1].clone())
         aggr, target = values[..., 0:1], values[..., 1:2]
-        weights = {term: (1.0 - aggr) * w if term in CAUTION_TERMS else torch.full_like(aggr, w)
+        weights = {term: (1.0 - aggr) * w if term in CAUTION_TERMS
+                   else aggr * w if term in HURRY_TERMS else torch.full_like(aggr, w)
                    for term, w in self.weights.items()}
         td.set((group, "reward_weights"),
                TensorDict(weights, batch_size=aggr.shape[:-1], device=aggr.device))
