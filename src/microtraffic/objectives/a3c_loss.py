@@ -78,15 +78,13 @@ def split_common(actor: TensorDictModuleBase, critic: TensorDictModuleBase) -> _
     """``(common trunk, actor head, critic head)`` when actor and critic are sequences that
     begin with the same module, else ``None``. The heads hold the same modules (and so the same
     parameters) as the whole networks."""
-    if not (isinstance(actor, TensorDictSequential) and isinstance(critic, TensorDictSequential)):
+    # the actor must stay a probabilistic sequence: the loss needs its distribution
+    if not (isinstance(actor, SafeProbabilisticTensorDictSequential)
+            and isinstance(critic, TensorDictSequential)):
         return None
     if len(actor.module) < 3 or len(critic.module) < 2 or actor.module[0] is not critic.module[0]:
         return None
-    if isinstance(actor, SafeProbabilisticTensorDictSequential):
-        actor_head: TensorDictModuleBase = SafeProbabilisticTensorDictSequential(
-            *actor.module[1:])
-    else:
-        return None  # the loss needs the actor's distribution: a probabilistic sequence
+    actor_head = SafeProbabilisticTensorDictSequential(*actor.module[1:])
     rest = list(critic.module[1:])
     critic_head = rest[0] if len(rest) == 1 else TensorDictSequential(*rest)
     return actor.module[0], actor_head, critic_head
