@@ -133,10 +133,10 @@ ratio to the env step                       0.04    0.03
 ==========================================  ======  ======
 
 The issue's 30k agent-steps/s through the loop is a GPU figure: 26x this worker even with the
-trunk run once. The features rows of that run (with one more feature per vehicle, the needed
-braking behind the leader): env step 385 / 1,486 / 4,882 / 13,996 lane-steps/s at 1 / 4 / 16 /
-64 lanes, one training worker 245 / 928 / 2,962 / 7,333, ratios 0.64 / 0.62 / 0.61 / 0.52
-(target 0.7).
+trunk run once. The features rows of that run (measured while the needed braking behind the
+leader was a ninth feature of every vehicle; it is now the env option ``leader_braking``): env
+step 385 / 1,486 / 4,882 / 13,996 lane-steps/s at 1 / 4 / 16 / 64 lanes, one training worker
+245 / 928 / 2,962 / 7,333, ratios 0.64 / 0.62 / 0.61 / 0.52 (target 0.7).
 
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
