@@ -8,6 +8,8 @@ PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO   ?= runs/demo
 DEMO_SECONDS ?= 240
 PRETRAIN_SECONDS ?= 1800
+# the shipped model's seed (docs/pretrained.md's ladder has the seed-0 run of the same recipe)
+PRETRAIN_SEED ?= 1
 # The main job's recipe (and the pretrained model's) is data: src/microtraffic/recipes/
 # roundabout.toml, read by `microtraffic train --recipe roundabout`, the benchmark and the tests.
 
@@ -35,7 +37,8 @@ demo: install
 
 # The pretrained model shipped as package data (src/microtraffic/pretrained/).
 pretrained: install
-	$(BIN)/microtraffic train --recipe roundabout --seconds $(PRETRAIN_SECONDS) --out runs/pretrained
+	$(BIN)/microtraffic train --recipe roundabout --seconds $(PRETRAIN_SECONDS) --seed $(PRETRAIN_SEED) \
+		--out runs/pretrained
 	$(BIN)/python -c "from microtraffic.a3c.checkpoint import export_policy; \
 		export_policy('runs/pretrained/checkpoint.pt', \
 		'src/microtraffic/pretrained/roundabout_features.pt')"

@@ -10,11 +10,16 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from microtraffic import recipes
-from microtraffic.a3c import A3C, A3CConfig
+from microtraffic.a3c import A3C, A3CConfig, load_checkpoint
 from microtraffic.agents import IDMPolicy
 from microtraffic.envs import make
 from microtraffic.nets import traffic_actor_critic
 from microtraffic.pretrained import pretrained_path
+from microtraffic.sim.features import features, num_features
+
+# the features the shipped model was trained on (with the needed braking behind the leader?)
+_TRAINED_LB = bool(load_checkpoint(pretrained_path())["meta"]["env"]["kwargs"].get(
+    "leader_braking", False))
 
 
 def _env(**kw):
@@ -23,8 +28,12 @@ def _env(**kw):
                 danger_time=4.0, **kw)
 
 
-def test_background_vehicles_follow_the_frozen_policy_and_are_no_agents():
-    env = _env(background_style={"aggressiveness": 0.2, "target_speed": 7.0})
+@pytest.mark.parametrize("leader_braking", [False, True])
+def test_background_vehicles_follow_the_frozen_policy_and_are_no_agents(leader_braking):
+    """Whatever the env's own learners observe, the frozen policy reads the features it was
+    trained on."""
+    env = _env(background_style={"aggressiveness": 0.2, "target_speed": 7.0},
+               leader_braking=leader_braking)
     check_env_specs(env)
     assert env.action_spec["car", "action"].shape == (4, 4)  # learners only
     frozen = recipes.load_policy(pretrained_path(), num_envs=1).actors["car"]
@@ -34,7 +43,7 @@ def test_background_vehicles_follow_the_frozen_policy_and_are_no_agents():
     for _ in range(60):
         td = IDMPolicy(env)(td)
         a = env._accelerations(td)[:, bg]  # what the env asks of the background slots
-        feats = env._features[:, bg]
+        feats = features(w, 4, leader_braking=_TRAINED_LB)[:, bg]
         active = w.active[:, bg]
         style = torch.tensor([0.2, 0.7]).expand(4, 4, 2) * active[..., None]
         obs = torch.cat([feats, style], -1)  # as the style transform shows it
@@ -71,7 +80,7 @@ def test_passive_drivers_complete_trips_and_a3c_trains_only_the_learners():
 
 @pytest.mark.parametrize("kw,pattern", [
     ({"background_style": {"mood": 1.0}}, r"background_style keys \['mood'\]"),
-    ({"neighbours": 2}, "reads observations of width 38"),
+    ({"neighbours": 2}, f"reads observations of width {num_features(4, _TRAINED_LB) + 2}"),
 ])
 def test_bad_passive_options_are_named(kw, pattern):
     with pytest.raises(ValueError, match=pattern):

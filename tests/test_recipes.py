@@ -15,7 +15,7 @@ def test_the_shipped_roundabout_recipe_is_the_main_job():
     assert r["env"]["name"] == "roundabout"
     assert r["env"]["kwargs"] == {
         "num_envs": 64, "typologies": {"car": 8}, "dt": 0.4, "max_vehicle_steps": 150,
-        "danger_time": 4.0, "layouts": 16,
+        "danger_time": 4.0, "layouts": 16, "leader_braking": True,
         "draw": {"arms": [3, 5], "radius": [10.0, 25.0], "arm_length": [30.0, 60.0],
                  "angle_jitter": 15.0, "demand": [720.0, 1440.0]}}
     assert r["env"]["transforms"] == [["style", {}]]

@@ -6,14 +6,13 @@ import math
 
 import pytest
 import torch
-from traffic_helpers import constant_driver
+from traffic_helpers import constant_driver, empty_world, merge_conflict, place
 
 from microtraffic.agents import IDMParams, IDMPolicy
 from microtraffic.envs.traffic import make_roundabout
 from microtraffic.eval import traffic_metrics
 from microtraffic.eval.safety import HORIZON, SafetyMeasures, SafetyRecorder
-from microtraffic.sim import World, roundabout
-from microtraffic.sim.vehicle import VehicleParams
+from microtraffic.sim import roundabout
 
 
 @pytest.fixture(scope="module")
@@ -21,35 +20,18 @@ def net():
     return roundabout(arms=3)
 
 
-def _merge(net):
-    """(a, b, k): an entering route ``a`` that merges into ring route ``b`` at conflict ``k``."""
-    return next((a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
-                if net.c_yield[a, b, k] and net.c_merge[a, b, k])
-
-
-def _world(net, n=2):
-    w = World(net, [VehicleParams()] * n, 1, dt=0.2, density=0.0,
-              generator=torch.Generator().manual_seed(0))
-    w.reset(torch.zeros(1, dtype=torch.bool))
-    return w
-
-
-def _place(w, slot, route, s, v):
-    w.active[0, slot] = True
-    w.route[0, slot] = route
-    w.s[0, slot], w.v[0, slot] = s, v
 
 
 @pytest.mark.parametrize("lag", [0.8, 2.5])
 def test_pet_is_the_time_between_one_rear_clearing_and_the_other_front_arriving(net, lag):
-    a, b, k = _merge(net)
-    w = _world(net)
+    a, b, k = merge_conflict(net)
+    w = empty_world(net)
     p_ring = float(w.conflicts.point[0, 0, b, a, k])
     p_entry = float(w.conflicts.point[0, 0, a, b, k])
     L, v = float(w.length[0]), 5.0
     # the ring car's rear clears the merge point at t = 1 s; the entering car arrives lag later
-    _place(w, 1, b, p_ring + L - 1.0 * v, v)
-    _place(w, 0, a, p_entry - (1.0 + lag) * v, v)
+    place(w, 1, b, p_ring + L - 1.0 * v, v)
+    place(w, 0, a, p_entry - (1.0 + lag) * v, v)
     w.interaction = w._interact()
     rec = SafetyRecorder(w)
     for _ in range(int((2.0 + lag) / w.dt) + 2):
@@ -62,10 +44,10 @@ def test_pet_is_the_time_between_one_rear_clearing_and_the_other_front_arriving(
 
 
 def test_min_ttc_is_the_gap_over_the_closing_speed(net):
-    w = _world(net)
+    w = empty_world(net)
     route = 0
-    _place(w, 1, route, 30.0, 3.0)  # the leader, slower
-    _place(w, 0, route, 30.0 - w.length[0].item() - 12.0, 5.0)  # 12 m behind, 2 m/s faster
+    place(w, 1, route, 30.0, 3.0)  # the leader, slower
+    place(w, 0, route, 30.0 - w.length[0].item() - 12.0, 5.0)  # 12 m behind, 2 m/s faster
     w.interaction = w._interact()
     rec = SafetyRecorder(w)
     steps = 10

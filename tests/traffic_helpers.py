@@ -11,6 +11,9 @@ from torchrl.envs import EnvBase
 
 from microtraffic import recipes
 from microtraffic.envs import make_with_transforms
+from microtraffic.sim import World
+from microtraffic.sim.network import Network
+from microtraffic.sim.vehicle import VehicleParams
 
 
 def styled_roundabout(num_envs: int = 8, seed: int | None = None,
@@ -22,6 +25,27 @@ def styled_roundabout(num_envs: int = 8, seed: int | None = None,
                   for name, kw in spec["transforms"]]
     return make_with_transforms(spec["name"], transforms=transforms,
                                 **{**spec["kwargs"], "num_envs": num_envs, "seed": seed})
+
+
+def empty_world(net: Network, n: int = 2) -> World:
+    """One world of ``n`` car slots on ``net``, empty and without demand: place cars by hand."""
+    w = World(net, [VehicleParams()] * n, 1, dt=0.2, density=0.0,
+              generator=torch.Generator().manual_seed(0))
+    w.reset(torch.zeros(1, dtype=torch.bool))
+    return w
+
+
+def merge_conflict(net: Network) -> tuple[int, int, int]:
+    """(a, b, k): an entering route ``a`` that merges into ring route ``b`` at conflict ``k``."""
+    return next((a, b, k) for a, b, k in net.c_valid.nonzero().tolist()
+                if net.c_yield[a, b, k] and net.c_merge[a, b, k])
+
+
+def place(w: World, slot: int, route: int, s: float, v: float) -> None:
+    """Put a car in ``slot`` of world 0 at arc position ``s`` of ``route``, at speed ``v``."""
+    w.active[0, slot] = True
+    w.route[0, slot] = route
+    w.s[0, slot], w.v[0, slot] = s, v
 
 
 class _Always(nn.Module):

@@ -4,8 +4,9 @@ sees their transitions, so they send no updates.
 
 A :class:`LearnedDriver` is built from a checkpoint (a path, or ``"pretrained"`` for the
 shipped roundabout model) and a fixed driving style. Each step it reads the background
-vehicles' feature observations, appends their style as the style transform would, and takes
-the mode of the frozen policy.
+vehicles' feature observations (those it was trained on: with the needed braking behind the
+leader if its env had ``leader_braking``), appends their style as the style transform would,
+and takes the mode of the frozen policy.
 """
 
 from __future__ import annotations
@@ -49,6 +50,8 @@ class LearnedDriver:
             raise ValueError(f"background_style keys {unknown}; expected some of "
                              f"{list(STYLE_KEYS)}")
         self.speed_scale = float(styled[0].get("speed_scale", 10.0)) if styled else None
+        # the features it was trained on, whatever the env it drives in observes itself
+        self.leader_braking = bool(spec["kwargs"].get("leader_braking", False))
         policy = recipes.load_policy(data, **{"num_envs": 1})
         if len(policy.actors) != 1:
             raise ValueError(f"background_policy {str(checkpoint)!r} has groups "

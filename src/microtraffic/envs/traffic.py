@@ -344,8 +344,9 @@ class TrafficEnv(EnvBase):
                                self.background_driver)
                 accel[:, bg] = ia[:, bg]
             else:
-                feats = self._features if self._features is not None else features(
-                    w, self.neighbours, leader_braking=self.leader_braking)
+                lb = self.background_policy.leader_braking
+                feats = (self._features if self._features is not None and lb == self.leader_braking
+                         else features(w, self.neighbours, leader_braking=lb))
                 accel[:, bg] = self.background_policy.accelerations(feats[:, bg],
                                                                     w.active[:, bg])
         return accel

@@ -6,7 +6,8 @@ time of the vehicles that arrived, the mean accepted gap at the conflict-zone en
 throughput in vehicles per minute and environment, and the mean return of the vehicles that
 ended (the reward the policy was trained on, e.g. the style reward). On microtraffic's own
 simulator also the surrogate safety measures of :mod:`microtraffic.eval.safety` (PET at
-merges and crossings, minimum time-to-collision per vehicle), NaN elsewhere.
+merges and crossings, minimum time-to-collision per vehicle) and the crashed vehicles by type
+(:mod:`microtraffic.eval.crashes`: rear-end, at a conflict zone, other), NaN or 0 elsewhere.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from microtraffic.a3c.episodes import EpisodeReturns
+from microtraffic.eval.crashes import CrashRecorder
 from microtraffic.eval.safety import SafetyRecorder
 from microtraffic.sim.world import World
 
@@ -47,6 +49,11 @@ class TrafficMetrics:
     median_min_ttc: float = math.nan
     pet_histogram: list[int] = field(default_factory=list)  # per 0.5 s, 0-10 s
     min_ttc_histogram: list[int] = field(default_factory=list)
+    # crashed vehicles by type (they sum to ``crashed`` on microtraffic's simulator, 0 elsewhere)
+    crashed_rear_end: int = 0
+    crashed_at_conflict: int = 0
+    crashed_other: int = 0
+    crashed_in_junction: int = 0  # inside a junction in the step before (the rest: outside)
 
     @property
     def positive_ratio(self) -> float:
@@ -60,9 +67,15 @@ class TrafficMetrics:
     def timeout_ratio(self) -> float:
         return self.timed_out / self.ended if self.ended else math.nan
 
+    @property
+    def rear_end_share(self) -> float:
+        """Share of the crashed vehicles that crashed rear-end (NaN without crashes)."""
+        return self.crashed_rear_end / self.crashed if self.crashed else math.nan
+
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "positive_ratio": self.positive_ratio,
-                "crash_ratio": self.crash_ratio, "timeout_ratio": self.timeout_ratio}
+                "crash_ratio": self.crash_ratio, "timeout_ratio": self.timeout_ratio,
+                "rear_end_share": self.rear_end_share}
 
 
 class _Tally:
@@ -125,15 +138,17 @@ def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 100
     tallies = {g: _Tally(g) for g in groups}
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     base = getattr(env, "base_env", env)
-    recorder = None
+    recorder = crash_recorder = None
     with torch.no_grad(), set_exploration_type(mode):
         td = env.reset()
         if isinstance(getattr(base, "world", None), World):
             recorder = SafetyRecorder(base.world)
+            crash_recorder = CrashRecorder(base.world)
         for _ in range(steps):
             td, td_next = env.step_and_maybe_reset(policy(td))
-            if recorder is not None:
+            if recorder is not None and crash_recorder is not None:
                 recorder.observe()
+                crash_recorder.observe()
             for g in groups:
                 tallies[g].add(td, g)
             td = td_next
@@ -141,7 +156,9 @@ def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 100
     out = {}
     for g, t in tallies.items():
         safety = None
-        if recorder is not None and g in getattr(base, "group_slices", {}):
-            safety = recorder.result(base.group_slices[g]).summary()
+        if (recorder is not None and crash_recorder is not None
+                and g in getattr(base, "group_slices", {})):
+            sl = base.group_slices[g]
+            safety = {**recorder.result(sl).summary(), **crash_recorder.result(sl).summary()}
         out[g] = t.result(minutes, safety)
     return out

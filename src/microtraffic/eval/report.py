@@ -35,7 +35,7 @@ PLOTTED = (
 )
 TABLE = ("positive_ratio", "crash_ratio", "timeout_ratio", "mean_speed", "mean_travel_time",
          "mean_entry_gap", "throughput_per_min", "mean_return", "pet_below_1_5s",
-         "ttc_below_1_5s")
+         "ttc_below_1_5s", "rear_end_share")
 
 
 Ranges = Mapping[str, Sequence[float]]

@@ -18,8 +18,9 @@ about when I do?); without them, a learned driver had to divide distances by spe
 merging into priority vehicles that arrived at the same moment. The needed braking does the
 same for the leader: ``v^2 / (2 (gap + v_l^2 / (2 b_l)))`` is a ratio of squares that the policy
 otherwise has to learn, and most crashes of learned drivers were rear-end ones, into a queue
-at a give-way line. It is an option (off by default, so the shipped model's 36 features stay
-what they are): docs/pretrained.md's ladder has what it changed.
+at a give-way line. It is an option, off by default so that checkpoints from before it (36
+features) still fit their envs; the roundabout recipe and the shipped model have it on
+(docs/pretrained.md's ladder has what it changed).
 """
 
 from __future__ import annotations

@@ -254,6 +254,8 @@ class World:
         self.accel = torch.zeros(E, N, **f)
         self.age = torch.zeros(E, N, dtype=torch.long, **z)
         self.steps = torch.zeros(E, dtype=torch.long, **z)
+        # (env, slot, other slot) of the overlaps found in the last step, both ways round
+        self.crash_pairs = torch.zeros(0, 3, dtype=torch.long, **z)
         self.target_speed = self.cruise.expand(E, N).clone()
         # arrivals waiting off the map: per entry a ring of arrival steps, its head and length
         self.queue = torch.zeros(E, n_entries, WAITING_PER_ENTRY, **f)
@@ -471,7 +473,8 @@ class World:
 
     def _crashes(self, acted: Tensor) -> Tensor:
         """Vehicles whose footprint overlaps another one; the exact separating-axis test runs
-        only on the pairs whose bounding circles touch."""
+        only on the pairs whose bounding circles touch. The overlapping pairs are kept in
+        ``crash_pairs`` (what :mod:`microtraffic.eval.crashes` classifies)."""
         xy, heading = self.pose()
         d2 = (xy[:, :, None, :] - xy[:, None, :, :]).square().sum(-1)  # [E, N, N]
         radius = 0.5 * torch.sqrt(self.length**2 + self.width**2)
@@ -480,6 +483,7 @@ class World:
         cand &= ~torch.eye(self.N, dtype=torch.bool, device=self.device)
         crashed = torch.zeros_like(acted)
         e, i, j = cand.nonzero(as_tuple=True)
+        self.crash_pairs = torch.stack([e, i, j], 1)[:0]
         if len(e) == 0:
             return crashed
         pair_xy = torch.stack([xy[e, i], xy[e, j]], 1)[None]  # [1, M, 2, 2]
@@ -488,6 +492,7 @@ class World:
         hw = torch.stack([self.width[i], self.width[j]], 1)[None] / 2
         hit = rectangles_overlap(pair_xy[0], pair_h[0], hl[0], hw[0])[:, 0, 1]
         crashed[e[hit], i[hit]] = True
+        self.crash_pairs = torch.stack([e[hit], i[hit], j[hit]], 1)
         return crashed
 
     def _events(self, it: Interaction, acted: Tensor, s_prev: Tensor

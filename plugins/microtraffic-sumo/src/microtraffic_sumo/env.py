@@ -182,7 +182,8 @@ class SumoEnv(EnvBase):
 
     Args mirror :class:`microtraffic.envs.traffic.TrafficEnv` where they mean the same
     (``typologies``, ``world`` or its fields as keywords, ``action_mode``, ``actions``,
-    ``reward_weights``, ``max_steps``, ``neighbours``, ``seed``); the others:
+    ``reward_weights``, ``max_steps``, ``neighbours``, ``leader_braking``, ``seed``); the
+    others:
 
     * ``net_file``: a SUMO ``.net.xml``; ``route_files``, ``additional_files``: SUMO's own
       demand and extras (without route files, the env generates the demand);
@@ -223,6 +224,7 @@ class SumoEnv(EnvBase):
         reward_weights: Mapping[str, float] | None = None,
         max_steps: int | None = None,
         neighbours: int = 4,
+        leader_braking: bool = False,
         sumo_step: float = 0.1,
         speed_limit: float | None = None,
         route_filter: Callable[[list[str]], bool] | None = None,
@@ -302,6 +304,7 @@ class SumoEnv(EnvBase):
         self.config = world
         self.max_steps = max_steps
         self.neighbours = int(neighbours)
+        self.leader_braking = bool(leader_braking)
         self.reward_weights = weights
         self.drivers = drivers
         self.background_style = dict(background_style) if background_style else None
@@ -457,7 +460,7 @@ class SumoEnv(EnvBase):
         n = self.n_learner_slots
         shp = (E, n)
         entries: dict[str, Any] = {
-            "observation": Unbounded((E, n, num_features(self.neighbours)),
+            "observation": Unbounded((E, n, num_features(self.neighbours, self.leader_braking)),
                                      dtype=torch.float32, device=dev),
             "mask": Categorical(2, shp, dtype=torch.bool, device=dev),
             "is_init": Categorical(2, (E, n, 1), dtype=torch.bool, device=dev),
@@ -892,7 +895,7 @@ class SumoEnv(EnvBase):
         state's tensors are views the next step overwrites)."""
         st = self.state
         present, valid = st.active.clone(), st.alive()
-        obs = features(st.as_world(), self.neighbours)
+        obs = features(st.as_world(), self.neighbours, leader_braking=self.leader_braking)
         g, sl = self.typology.name, self.group_slices[self.typology.name]
         m = valid[:, sl]
         m1 = present[:, sl, None]
