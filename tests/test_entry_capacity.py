@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from microtraffic import recipes
@@ -28,6 +30,7 @@ def test_the_saturated_entry_yields_to_a_growing_circulating_flow():
     assert busy["capacity"] < free["capacity"] - 100.0
     assert busy["hcm"] == pytest.approx(hcm_capacity(busy["circulating"]))
     assert free["crash_ratio"] == 0.0 and busy["crash_ratio"] == 0.0  # the IDM baseline
+    assert math.isnan(busy["rear_end_share"])  # no crash, so no share of rear-end ones
 
 
 def test_capacity_needs_a_sweep_report(capsys):

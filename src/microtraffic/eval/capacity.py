@@ -23,6 +23,8 @@ import torch
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from microtraffic.eval.crashes import CrashRecorder
+
 HCM_INTERCEPT = 1130.0  # veh/h: HCM 2010 single-lane roundabout entry capacity at v_c = 0
 HCM_SLOPE = 1.0e-3  # h/veh
 SECONDS_PER_HOUR = 3600.0
@@ -75,7 +77,8 @@ def entry_capacity(
     seed: int = 0,
 ) -> list[dict[str, float]]:
     """One row per demand level: the saturated entry's capacity and the circulating flow
-    (veh/h), crashes and timeouts, and HCM 2010's capacity at that circulating flow. The
+    (veh/h), crashes (and the share of them that were rear-end) and timeouts, and HCM 2010's
+    capacity at that circulating flow. The
     learned drivers are ``checkpoint``'s (a loaded checkpoint), its nets built for the
     capacity env's 40 slots (:func:`~microtraffic.recipes.load_policy`); None runs the IDM
     baseline (:class:`~microtraffic.agents.IDMPolicy`)."""
@@ -119,12 +122,16 @@ def _run(env: Any, actors: Sequence[TensorDictModuleBase] | None, seconds: float
     dt = w.dt
     steps, first = round((warmup + seconds) / dt), round(warmup / dt)
     entered = passed = crashed = timed_out = ended = 0
+    crashes = None
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
         for step in range(steps):
+            if step == first:  # the measurement starts: crashes are classified from here
+                crashes = CrashRecorder(w)
             s_prev, route = w.s.clone(), w.route.clone()
             td, td_next = env.step_and_maybe_reset(policy(td))
-            if step >= first:
+            if crashes is not None:  # past the warm-up
+                crashes.observe()
                 acted = w.active & (w.s > s_prev)
                 ln, pt = line[route], point[route]
                 entered += int((acted & entry0[route] & (s_prev <= ln) & (w.s > ln)).sum())
@@ -140,4 +147,6 @@ def _run(env: Any, actors: Sequence[TensorDictModuleBase] | None, seconds: float
     v_c = passed / hours
     return {"capacity": entered / hours, "circulating": v_c, "hcm": hcm_capacity(v_c),
             "crash_ratio": crashed / ended if ended else math.nan,
-            "timeout_ratio": timed_out / ended if ended else math.nan}
+            "timeout_ratio": timed_out / ended if ended else math.nan,
+            "rear_end_share": (crashes.result().rear_end / crashed
+                               if crashes is not None and crashed else math.nan)}

@@ -178,14 +178,17 @@ def write_report(out_dir: str | Path, results: Mapping[str, Mapping[str, Sweep]]
 def capacity_table(capacity: Mapping[str, Sequence[Mapping[str, float]]]) -> str:
     """One line per (driver, demand level) of an entry-capacity ramp."""
     head = (f"{'driver':>8s} {'demand':>7s} {'circulating':>11s} {'capacity':>8s} "
-            f"{'HCM 2010':>8s} {'vs HCM %':>8s} {'crashes':>7s} {'timeouts':>8s}")
+            f"{'HCM 2010':>8s} {'vs HCM %':>8s} {'crashes':>7s} {'rear-end':>8s} "
+            f"{'timeouts':>8s}")
     lines = [head, "-" * len(head)]
     for driver, rows in capacity.items():
         for r in rows:
             dev = 100 * (r["capacity"] - r["hcm"]) / r["hcm"]
             lines.append(f"{driver:>8s} {r['demand']:7.0f} {r['circulating']:11.0f} "
                          f"{r['capacity']:8.0f} {r['hcm']:8.0f} {dev:8.1f} "
-                         f"{_cell(r['crash_ratio'], 7)} {_cell(r['timeout_ratio'], 8)}")
+                         f"{_cell(r['crash_ratio'], 7)} "
+                         f"{_cell(r.get('rear_end_share', math.nan), 8)} "
+                         f"{_cell(r['timeout_ratio'], 8)}")
     return "\n".join(lines)
 
 
