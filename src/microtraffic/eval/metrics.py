@@ -138,17 +138,15 @@ def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 100
     tallies = {g: _Tally(g) for g in groups}
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     base = getattr(env, "base_env", env)
-    recorder = crash_recorder = None
+    recorders: tuple[SafetyRecorder, CrashRecorder] | None = None  # microtraffic's own world
     with torch.no_grad(), set_exploration_type(mode):
         td = env.reset()
         if isinstance(getattr(base, "world", None), World):
-            recorder = SafetyRecorder(base.world)
-            crash_recorder = CrashRecorder(base.world)
+            recorders = SafetyRecorder(base.world), CrashRecorder(base.world)
         for _ in range(steps):
             td, td_next = env.step_and_maybe_reset(policy(td))
-            if recorder is not None and crash_recorder is not None:
+            for recorder in recorders or ():
                 recorder.observe()
-                crash_recorder.observe()
             for g in groups:
                 tallies[g].add(td, g)
             td = td_next
@@ -156,9 +154,8 @@ def traffic_metrics(env: EnvBase, policy: TensorDictModuleBase, steps: int = 100
     out = {}
     for g, t in tallies.items():
         safety = None
-        if (recorder is not None and crash_recorder is not None
-                and g in getattr(base, "group_slices", {})):
+        if recorders is not None and g in getattr(base, "group_slices", {}):
             sl = base.group_slices[g]
-            safety = {**recorder.result(sl).summary(), **crash_recorder.result(sl).summary()}
+            safety = {k: v for r in recorders for k, v in r.result(sl).summary().items()}
         out[g] = t.result(minutes, safety)
     return out

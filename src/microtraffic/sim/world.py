@@ -255,7 +255,7 @@ class World:
         self.age = torch.zeros(E, N, dtype=torch.long, **z)
         self.steps = torch.zeros(E, dtype=torch.long, **z)
         # (env, slot, other slot) of the overlaps found in the last step, both ways round
-        self.crash_pairs = torch.zeros(0, 3, dtype=torch.long, **z)
+        self.crash_pairs = self._no_crash_pairs = torch.zeros(0, 3, dtype=torch.long, **z)
         self.target_speed = self.cruise.expand(E, N).clone()
         # arrivals waiting off the map: per entry a ring of arrival steps, its head and length
         self.queue = torch.zeros(E, n_entries, WAITING_PER_ENTRY, **f)
@@ -483,7 +483,7 @@ class World:
         cand &= ~torch.eye(self.N, dtype=torch.bool, device=self.device)
         crashed = torch.zeros_like(acted)
         e, i, j = cand.nonzero(as_tuple=True)
-        self.crash_pairs = torch.stack([e, i, j], 1)[:0]
+        self.crash_pairs = self._no_crash_pairs
         if len(e) == 0:
             return crashed
         pair_xy = torch.stack([xy[e, i], xy[e, j]], 1)[None]  # [1, M, 2, 2]
