@@ -138,6 +138,34 @@ leader was a ninth feature of every vehicle; it is now the env option ``leader_b
 step 385 / 1,486 / 4,882 / 13,996 lane-steps/s at 1 / 4 / 16 / 64 lanes, one training worker
 245 / 928 / 2,962 / 7,333, ratios 0.64 / 0.62 / 0.61 / 0.52 (target 0.7).
 
+The env's output without TensorDict's per-entry checks (``microtraffic._tensordicts``: the env
+and the style transform build their tensordicts with TensorDict's unchecked constructor, the
+reward terms, speeds and rewards are zeroed for empty slots in one pass and handed out as views,
+the style's entries are views of its values, and a group that is every slot takes its
+per-vehicle weights as they come). The outputs are bitwise the same (120 steps of 4 lanes,
+root and next, compared entry by entry). Measured against the commit before
+(``git worktree add ../before 90a7e1c``, then ``bench_recipe_env`` in fresh processes of both
+checkouts one after the other, 100-step medians, a slower machine than the rows above,
+load average 0.5-1.0), env step before / after in ms, and the median ratio over the rounds:
+
+=======  ===================  ===================  ===================  ==========================
+lanes    before (ms)          after (ms)           speed-up (median)    rounds
+=======  ===================  ===================  ===================  ==========================
+1        4.09, 4.06, 3.99     3.68, 3.63, 4.03     1.11x                3
+4        4.50, 4.47, 4.23     4.10, 4.08, 4.10     1.10x                3
+16       4.95, 5.41, 5.97     4.70, 4.53, 5.12     1.17x                3
+64       6.85-8.98            6.69-8.68            1.02x (0.79-1.15x)   7
+=======  ===================  ===================  ===================  ==========================
+
+So about a tenth off a step at 1-16 lanes, and nothing measurable at 64 lanes, where the
+world's own ops are most of the step; the 3x per-call cut the throughput issue asks for stays
+missed (about 680 tensor ops a step remain, 166 of them in the relation pass, at about 5 us each,
+dispatch and Python included, on this machine). ``--loop-only`` rows of both checkouts, two runs each, in turns
+(before / after, lane-steps/s of one training worker): 165, 154 / 165, 161 at 1 lane; 628,
+605 / 618, 668 at 4; 1,832, 2,008 / 2,113, 1,725 at 16; 4,880, 5,279 / 5,895, 5,305 at 64; the
+ratio to the env step 0.52-0.69 before and 0.55-0.80 after (target 0.7): within the noise of
+these runs, the loop is as far from its target as before.
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.

@@ -104,3 +104,19 @@ def test_fixed_values_pin_the_style():
 def test_bad_style_input(kwargs, pattern):
     with pytest.raises(ValueError, match=pattern):
         DrivingStyle(**kwargs)
+
+
+def test_earlier_outputs_keep_their_values_as_vehicles_respawn():
+    # the outputs hold views of the transform's values: a later draw must never change them
+    env = _env()
+    td = env.reset()
+    first, td = env.step_and_maybe_reset(env.rand_action(td))
+    kept = first.clone()
+    spawned = 0
+    for _ in range(60):
+        out, td = env.step_and_maybe_reset(env.rand_action(td))
+        spawned += int(out["next", "car", "is_init"].sum())
+    assert spawned > 5  # slots were redrawn meanwhile
+    for key in (("car", "style"), ("car", "reward_weights"), ("car", "target_speed"),
+                ("next", "car", "style"), ("next", "car", "observation")):
+        assert (first.get(key) == kept.get(key)).all(), key

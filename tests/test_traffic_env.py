@@ -34,6 +34,33 @@ def test_single_env_keeps_the_batch_dimension():
     assert td["next", "car", "mask"].shape == (1, 3, 8)
 
 
+def _assert_well_formed(td, where="root"):
+    """Every entry's leading dims are its tensordict's batch size, on its device (what the env
+    builds without TensorDict's own checks)."""
+    for key in td.keys():
+        value = td.get(key)
+        assert value.shape[: td.batch_dims] == td.batch_size, (where, key, value.shape)
+        assert value.device == td.device, (where, key, value.device)
+        if hasattr(value, "batch_size"):
+            _assert_well_formed(value, f"{where}/{key}")
+
+
+def test_outputs_are_well_formed_tensordicts():
+    bus = Typology("bus", VehicleParams(length=10.0, width=2.5, max_speed=10.0, cruise_speed=6.0),
+                   (-1.5, 0.0, 0.5), (230, 160, 30))
+    env = make_roundabout(num_envs=3, seed=0, typologies={CAR: 5, bus: 2})  # two groups
+    td = env.reset()
+    _assert_well_formed(td)
+    for _ in range(30):
+        full, td = env.step_and_maybe_reset(env.rand_action(td))
+        _assert_well_formed(full)
+    # the reward terms, speeds and rewards are zero exactly where no vehicle was
+    present = full["next", "car", "mask"] | full["next", "car", "done"].squeeze(-1)
+    for key in (("reward",), ("info", "speed"), *(("reward_terms", t) for t in REWARD_TERMS)):
+        value = full.get(("next", "car", *key)).squeeze(-1)
+        assert (value[~present] == 0).all(), key
+
+
 def lifecycle_rollout(steps=400, **kw):
     env = envs.make("roundabout", num_envs=6, seed=1, density=0.5, **kw)
     td = env.rollout(steps, IDMPolicy(env), break_when_any_done=False)

@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from microtraffic import plugins
+from microtraffic._tensordicts import built_td
 from microtraffic.agents.idm import IDMParams, idm_accel
 from microtraffic.agents.typologies import Typology, validate_actions
 from microtraffic.envs import passive
@@ -363,10 +364,14 @@ class TrafficEnv(EnvBase):
                 if term not in weights:
                     raise ValueError(f"({g!r}, 'reward_weights', {term!r}): unknown reward "
                                      f"term; expected some of {list(REWARD_TERMS)}")
+                value = given.get(term).reshape(self.num_envs, -1)
+                if sl == slice(0, self.world.N):  # the group is every slot
+                    weights[term] = value
+                    continue
                 base = weights[term]
                 full = (base.clone() if isinstance(base, torch.Tensor) else
                         torch.full((self.num_envs, self.world.N), base, device=self.device))
-                full[:, sl] = given.get(term).reshape(self.num_envs, -1)
+                full[:, sl] = value
                 weights[term] = full
         return weights
 
@@ -411,46 +416,43 @@ class TrafficEnv(EnvBase):
         else:
             obs = numeric(w)
             pixels = self.raster.render(slice(0, self.n_learner_slots), advance=advance)
+        # the values an empty slot shows as 0, masked in one pass and handed out as views
+        zeroed = [terms[t] for t in REWARD_TERMS] + [values["speed"]]
+        if reward is not None:
+            zeroed.append(reward.float())
+        cols = torch.where(present[..., None], torch.stack(zeroed, -1), 0.0)  # [E, N, M]
+        done = terminated | truncated
+        n_terms = len(REWARD_TERMS)
         data: dict[str, Any] = {}
         for g in self.groups:
             sl = self.group_slices[g]
             m = valid[:, sl]
-            m1 = present[:, sl, None]
-
-            def col(x: torch.Tensor, sl=sl, m1=m1) -> torch.Tensor:
-                x = x[:, sl, None]
-                return torch.where(m1, x, torch.zeros_like(x))
-
+            shape = m.shape
+            col = cols[:, sl, None].unbind(-1)  # M views [E, n, 1]
             group: dict[str, Any] = {
                 "observation": obs[:, sl],
                 "mask": m,
                 "is_init": is_init[:, sl, None],
-                "done": (terminated | truncated)[:, sl, None],
+                "done": done[:, sl, None],
                 "terminated": terminated[:, sl, None],
                 "truncated": truncated[:, sl, None],
-                "reward_terms": TensorDict(
-                    {t: col(terms[t]) for t in REWARD_TERMS}, batch_size=m.shape, device=dev
-                ),
-                "info": TensorDict(
-                    {
-                        **{k: flags[k][:, sl, None] for k in INFO_FLAGS},
-                        "speed": col(values["speed"]),
-                        "travel_time": values["travel_time"][:, sl, None],
-                        "entry_gap": values["entry_gap"][:, sl, None],
-                    },
-                    batch_size=m.shape,
-                    device=dev,
-                ),
+                "reward_terms": built_td(dict(zip(REWARD_TERMS, col)), shape, dev),
+                "info": built_td({
+                    **{k: flags[k][:, sl, None] for k in INFO_FLAGS},
+                    "speed": col[n_terms],
+                    "travel_time": values["travel_time"][:, sl, None],
+                    "entry_gap": values["entry_gap"][:, sl, None],
+                }, shape, dev),
             }
             if reward is not None:
-                group["reward"] = col(reward.float())
+                group["reward"] = col[n_terms + 1]
             if pixels is not None:
                 group["pixels"] = pixels[:, sl]
-            data[g] = TensorDict(group, batch_size=m.shape, device=dev)
+            data[g] = built_td(group, shape, dev)
         data["done"] = root_truncated.clone()
         data["terminated"] = torch.zeros_like(root_truncated)
         data["truncated"] = root_truncated
-        return TensorDict(data, batch_size=[E], device=self.device)
+        return built_td(data, torch.Size([E]), self.device)
 
     # ------------------------------------------------------------------ rendering
     def render(self, env_index: int = 0, size: int = 512,

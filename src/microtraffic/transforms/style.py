@@ -33,10 +33,11 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 
 from microtraffic import plugins
+from microtraffic._tensordicts import built_td
 from microtraffic.transforms.per_vehicle import PerVehicleTransform
 
 __all__ = ["DrivingStyle", "STYLE_KEYS", "DEFAULT_RANGES", "DEFAULT_WEIGHTS", "make_style"]
@@ -140,17 +141,20 @@ class DrivingStyle(PerVehicleTransform):
         return torch.stack(cols, -1)
 
     def write(self, td: TensorDictBase, group: str, values: torch.Tensor) -> None:
+        # the outputs hold views of ``values``: the base rebinds its values at every refresh
+        # and never changes them in place
         shown = torch.stack([values[..., 0], values[..., 1] / self.speed_scale], -1)
         self.append_observation(td, group, shown)
-        for i, key in enumerate(STYLE_KEYS):
-            td.set((group, "style", key), values[..., i : i + 1].clone())
+        shape, device = values.shape[:-1], values.device
         aggr, target = values[..., 0:1], values[..., 1:2]
-        weights = {term: (1.0 - aggr) * w if term in CAUTION_TERMS
+        calm = 1.0 - aggr
+        weights = {term: calm * w if term in CAUTION_TERMS
                    else aggr * w if term in HURRY_TERMS else torch.full_like(aggr, w)
                    for term, w in self.weights.items()}
-        td.set((group, "reward_weights"),
-               TensorDict(weights, batch_size=aggr.shape[:-1], device=aggr.device))
-        td.set((group, "target_speed"), target.clone())
+        sub = td.get(group)
+        sub.set("style", built_td(dict(zip(STYLE_KEYS, (aggr, target))), shape, device))
+        sub.set("reward_weights", built_td(weights, shape, device))
+        sub.set("target_speed", target)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         def per_key(keys: tuple[str, ...]) -> Callable[[torch.Size, Any], Composite]:
