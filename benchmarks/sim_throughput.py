@@ -159,12 +159,12 @@ lanes    before (ms)          after (ms)           speed-up (median)    rounds
 
 So about a tenth off a step at 1-16 lanes, and nothing measurable at 64 lanes, where the
 world's own ops are most of the step; the 3x per-call cut the throughput issue asks for stays
-missed (about 680 tensor ops a step remain, 166 of them in the relation pass, at about 5 us each,
-dispatch and Python included, on this machine). ``--loop-only`` rows of both checkouts, two runs each, in turns
-(before / after, lane-steps/s of one training worker): 165, 154 / 165, 161 at 1 lane; 628,
-605 / 618, 668 at 4; 1,832, 2,008 / 2,113, 1,725 at 16; 4,880, 5,279 / 5,895, 5,305 at 64; the
-ratio to the env step 0.52-0.69 before and 0.55-0.80 after (target 0.7): within the noise of
-these runs, the loop is as far from its target as before.
+missed (about 680 tensor ops a step remain, 166 of them in the relation pass, at about 5 us
+each, dispatch and Python included, on this machine). ``--loop-only`` rows of both checkouts,
+two runs each, in turns (before / after, lane-steps/s of one training worker): 165, 154 / 165,
+161 at 1 lane; 628, 605 / 618, 668 at 4; 1,832, 2,008 / 2,113, 1,725 at 16; 4,880, 5,279 /
+5,895, 5,305 at 64; the ratio to the env step 0.52-0.69 before and 0.55-0.80 after (target
+0.7): within the noise of these runs, the loop is as far from its target as before.
 
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
