@@ -2,7 +2,8 @@
 
 ``TensorDict(...)`` validates every entry (batch shape, device, type) as it is set; an env step
 that assembles a few dozen entries it has just computed itself pays that on every call (about
-a third of the output's cost at 1 lane: ``benchmarks/sim_throughput.py``'s docstring).
+a quarter of the output's cost at 1 lane, in cProfile; ``benchmarks/sim_throughput.py``'s
+docstring has what removing it gained).
 :func:`built_td` is for exactly those entries. It uses TensorDict's unchecked constructor, the
 one TorchRL itself calls on its hot paths, which tensordict offers only as a private
 classmethod; the public constructor is the fallback should it go away.
