@@ -166,6 +166,20 @@ two runs each, in turns (before / after, lane-steps/s of one training worker): 1
 5,895, 5,305 at 64; the ratio to the env step 0.52-0.69 before and 0.55-0.80 after (target
 0.7): within the noise of these runs, the loop is as far from its target as before.
 
+The loss's TD(1) targets with the critic evaluated only on the next states the recursion reads
+(``A3CLoss._td1_targets``: the segment's last step and the steps after a truncation, about a
+tenth of them, where TorchRL's ``TD1Estimator`` evaluates every next state and stacks the two
+copies first; the recursion is still TorchRL's). Measured against the commit before
+(``git worktree add ../before 0a57aa4``), on a busier machine than the rows above (load average
+1.6-2.7). The targets of one collected segment, the two ways in one process, interleaved, 20
+calls each, three rounds: 13.0-16.9 -> 8.9-12.0 ms at 64 lanes, 5.0-5.7 -> 3.6-4.3 ms at 16
+lanes (the critic's forward over the segment alone: 4.5-9.5 and 1.4 ms). Raster mode, where
+the next states went through the paper's convolutional trunk too, ``bench_training_loop(16, 8,
+"raster")`` in fresh processes of both checkouts, two rounds in turns: 553, 502 -> 802, 709
+agent-steps/s (1.41-1.45x). In features mode a 64-lane segment's loss and backward (35-42 ms)
+and the loop's rows moved less than these runs' noise (``--loop-only`` rows varied up to 2x
+between runs of the same checkout on this machine): the loop stays short of its 0.7.
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.
@@ -241,9 +255,10 @@ def _recipe_env(lanes: int, obs_mode: str = "features"):
     from microtraffic.envs import make_with_transforms
 
     spec = recipes.load_recipe("roundabout")["env"]
-    return make_with_transforms(spec["name"], transforms=spec["transforms"],
-                                **{**spec["kwargs"], "num_envs": lanes, "seed": 0,
-                                   "obs_mode": obs_mode})
+    kwargs = {**spec["kwargs"], "num_envs": lanes, "seed": 0, "obs_mode": obs_mode}
+    if obs_mode == "raster":
+        kwargs.pop("leader_braking", None)  # a feature: the raster has none
+    return make_with_transforms(spec["name"], transforms=spec["transforms"], **kwargs)
 
 
 def bench_recipe_env(lanes: int, seconds: float, obs_mode: str = "features") -> float:

@@ -79,7 +79,9 @@ def _returns(reward, terminated, truncated, v_next):
 
 @pytest.mark.parametrize("reduction", ["sum", "mean"])
 @pytest.mark.parametrize("masked", [False, True])
-def test_single_agent_matches_algorithm_4(reduction, masked):
+@pytest.mark.parametrize("estimator", ["td1", "gae_lambda_1"])
+def test_single_agent_matches_algorithm_4(reduction, masked, estimator):
+    """TD(1) takes the loss's own targets; GAE with lambda 1 (the same returns) TorchRL's path."""
     actor, critic = _nets()
     obs, next_obs, reward, terminated, truncated, action = _segment()
     done = terminated | truncated
@@ -101,7 +103,10 @@ def test_single_agent_matches_algorithm_4(reduction, masked):
         td["valid"] = mask
     loss = A3CLoss(actor, critic, entropy_coeff=0.0, critic_coeff=1.0, reduction=reduction,
                    mask_key="valid" if masked else None)
-    loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    if estimator == "td1":
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    else:
+        loss.make_value_estimator(ValueEstimators.GAE, gamma=GAMMA, lmbda=1.0)
     out = loss(td)
 
     with torch.no_grad():
@@ -270,3 +275,43 @@ def test_split_common_needs_the_same_first_module():
     other_actor, other_critic = _nets()
     assert split_common(other_actor, other_critic) is None  # separate nets: nothing to share
     assert split_common(actor, _shared_trunk_nets()[1]) is None  # equal, not the same module
+
+
+def test_td1_targets_read_the_critic_only_where_the_recursion_bootstraps():
+    """Per-agent terminations and truncations anywhere in a 3-lane segment: the targets and
+    advantages equal TorchRL's ``TD1Estimator`` (which evaluates every next state), while the
+    critic sees, of the next states, only the segment's last step and the steps where some
+    agent was truncated."""
+    g, lanes, steps, n = "car", 3, 6, 4
+    actor, critic = _nets(g)
+    gen = torch.Generator().manual_seed(3)
+    obs = torch.randn(lanes, steps, n, 2, generator=gen)
+    next_obs = torch.randn(lanes, steps, n, 2, generator=gen)
+    terminated = torch.rand(lanes, steps, n, 1, generator=gen) < 0.15
+    truncated = (torch.rand(lanes, steps, n, 1, generator=gen) < 0.1) & ~terminated
+    truncated[0] = False  # lane 0: no truncation, only its last step bootstraps
+    td = TensorDict({g: {"observation": obs, "action": torch.randint(N_ACT, (lanes, steps, n))},
+                     "next": {g: {"observation": next_obs,
+                                  "reward": torch.randn(lanes, steps, n, 1, generator=gen),
+                                  "done": terminated | truncated, "terminated": terminated}}},
+                    batch_size=[lanes, steps])
+    reference = TD1Estimator(gamma=GAMMA, value_network=critic)
+    reference.set_keys(value=(g, "state_value"), reward=(g, "reward"), done=(g, "done"),
+                       terminated=(g, "terminated"), advantage=(g, "advantage"),
+                       value_target=(g, "value_target"))
+    expected = reference(td.clone())
+
+    loss = A3CLoss(actor, critic, group=g)
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    seen: list[torch.Tensor] = []
+    critic.register_forward_hook(
+        lambda module, args, out: seen.append(args[0].get((g, "observation"))))
+    got = td.clone()
+    loss._td1_targets(got)
+    for key in ("value_target", "advantage", "state_value"):
+        torch.testing.assert_close(got[g, key], expected[g, key])
+    rows = truncated.flatten(2).any(-1)
+    rows[:, -1] = True
+    assert len(seen) == 2 and seen[0].shape == obs.shape  # every state, then the bootstraps
+    assert seen[1].shape == (int(rows.sum()), n, 2) and int(rows.sum()) < lanes * steps
+    torch.testing.assert_close(seen[1], next_obs[rows])

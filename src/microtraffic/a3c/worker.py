@@ -44,10 +44,9 @@ def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModu
     loss = A3CLoss(actor, critic, entropy_coeff=config.entropy_coeff,
                    critic_coeff=config.critic_coeff, loss_critic_type=config.loss_critic_type,
                    reduction=config.reduction, group=group or None)
-    # n-step returns; the critic is called on the segment's states and next states one after
-    # the other instead of under torch.vmap, whose dispatch costs more than it saves on a
-    # small CPU net (loss + backward 15 % faster at 64 lanes, benchmarks/sim_throughput.py)
-    loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma, deactivate_vmap=True)
+    # n-step returns: with TD(1) the loss evaluates the critic on the segment's states and on
+    # the next states it bootstraps from alone (A3CLoss._td1_targets)
+    loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma)
     return loss
 
 

@@ -4,8 +4,11 @@ Read it against Algorithm 4 of the reference:
 
 * line 18   ``R = 0 if s_t is terminal else V(s_t)``     -> the TD(1) estimator bootstraps the last
   step of the segment from ``V(s_{t})`` and cuts the recursion at a termination; a truncation
-  bootstraps from ``V(s_next)`` (``done`` but not ``terminated``);
-* line 20   ``R = r_i + gamma * R``, backwards over the segment  -> ``value_target``;
+  bootstraps from ``V(s_next)`` (``done`` but not ``terminated``). Those are the only next
+  states whose value the recursion reads, so :meth:`A3CLoss._td1_targets` evaluates the critic
+  on them alone (TorchRL's estimator evaluates it on every next state);
+* line 20   ``R = r_i + gamma * R``, backwards over the segment  -> ``value_target`` (TorchRL's
+  ``TD1Estimator.value_estimate``);
 * line 21   ``dtheta_pi += grad log pi(a_i|s_i) (R - V(s_i))``    -> ``loss_objective`` (negated,
   since optimisers descend) with the advantage ``R - V(s_i)`` held constant;
 * line 22   ``dtheta_v += grad (R - V(s_i))^2``  -> ``loss_critic`` (squared error,
@@ -38,6 +41,7 @@ from tensordict.utils import NestedKey
 from torchrl.modules.tensordict_module.probabilistic import SafeProbabilisticTensorDictSequential
 from torchrl.objectives import A2CLoss
 from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.value import TD1Estimator
 
 __all__ = ["A3CLoss", "split_common", "check_loss_options", "ENTROPY_COEFF", "CRITIC_COEFF",
            "REDUCTIONS", "CRITIC_LOSSES"]
@@ -194,17 +198,48 @@ class A3CLoss(A2CLoss):
         tensordict = self._broadcast_done(tensordict.copy())
         if self.common is not None:
             self.common(tensordict)  # with gradients: both heads' losses reach it, one backward
-            if self.tensor_keys.advantage not in tensordict.keys(True):
-                with torch.no_grad():  # the next states' features, for V(s') in the targets
-                    self.common(tensordict.get("next"))
-                # the advantage is a constant of the policy gradient (line 21): estimated on
-                # detached features (TorchRL's estimators keep the gradient of their inputs),
-                # or it would reach the trunk through them
-                estimated = self.value_estimator(tensordict.detach())
-                keys = self.tensor_keys
-                for key in (keys.advantage, keys.value_target, keys.value):
-                    tensordict.set(key, estimated.get(key))
+        if self.tensor_keys.advantage in tensordict.keys(True):
+            pass  # given: nothing to estimate
+        elif type(self.value_estimator) is TD1Estimator and not self.value_estimator.shifted:
+            self._td1_targets(tensordict)
+        elif self.common is not None:
+            with torch.no_grad():  # the next states' features, for V(s') in the targets
+                self.common(tensordict.get("next"))
+            # the advantage is a constant of the policy gradient (line 21): estimated on
+            # detached features (TorchRL's estimators keep the gradient of their inputs), or it
+            # would reach the trunk through them
+            estimated = self.value_estimator(tensordict.detach())
+            keys = self.tensor_keys
+            for key in (keys.advantage, keys.value_target, keys.value):
+                tensordict.set(key, estimated.get(key))
         return super().forward(tensordict)
+
+    def _td1_targets(self, tensordict: TensorDictBase) -> None:
+        """Lines 18-20 with the critic evaluated on the states the recursion reads: every
+        ``s_i`` (for the advantage ``R - V(s_i)``) and, of the next states, only those at the
+        segment's end and after a truncation (the rows of ``[*batch, time]`` where any agent's
+        recursion bootstraps). The recursion itself is TorchRL's ``TD1Estimator``."""
+        keys = self.tensor_keys
+        estimator = self.value_estimator
+        critic = self.critic_network
+        first = self.common if self.common is not None else critic  # what a next state feeds
+        with torch.no_grad():  # the advantage and the target are constants of the losses
+            value = critic(tensordict.select(*critic.in_keys).detach()).get(keys.value)
+            time_dim = estimator._get_time_dim(None, tensordict)
+            done = tensordict.get(("next", estimator.tensor_keys.done))
+            terminated = tensordict.get(("next", estimator.tensor_keys.terminated), done)
+            rows = (done & ~terminated).reshape(*tensordict.batch_size, -1).any(-1)
+            rows.select(time_dim, -1).fill_(True)
+            bootstrap = tensordict.get("next").select(*first.in_keys)[rows]
+            if self.common is not None:
+                self.common(bootstrap)
+            next_value = torch.zeros_like(value)
+            next_value[rows] = critic(bootstrap).get(keys.value)
+            target = estimator.value_estimate(tensordict, next_value=next_value,
+                                              time_dim=time_dim)
+        tensordict.set(keys.value, value)
+        tensordict.set(keys.advantage, target - value)
+        tensordict.set(keys.value_target, target)
 
     @staticmethod
     def total(losses: TensorDictBase) -> torch.Tensor:
