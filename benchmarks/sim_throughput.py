@@ -430,7 +430,7 @@ def main() -> None:
                                         share_common=False) * CARS
             print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
                   f"{loop_rate / env_rate:5.2f} | {whole:9,.0f} | {loop_rate / whole:5.2f}x")
-    if args.no_peers:
+    if args.no_peers or args.loop_only:  # the peers compare against the rows it skips
         return
     hw = bench_highway(seconds * 2)
     if hw is None:
