@@ -9,10 +9,11 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.distributions import Categorical
 from torchrl.modules import ActorValueOperator, ProbabilisticActor, ValueOperator
-from torchrl.objectives import ValueEstimators
+from torchrl.objectives import A2CLoss, ValueEstimators
 from torchrl.objectives.value import TD1Estimator
 
 from microtraffic.objectives import A3CLoss, split_common
+from microtraffic.objectives.a3c_loss import _GROUP_KEYS
 
 GAMMA = 0.9
 N_ACT = 3
@@ -265,7 +266,7 @@ def test_a_shared_trunk_runs_once_per_segment_with_the_same_losses_and_gradients
     # A2CLoss: the values of the states and next states (one call under vmap), the critic's
     # loss, the actor's log-probabilities
     assert len(calls_a) >= 3
-    assert calls_b == [True, False]  # once with gradients, once on the next states without
+    assert calls_b == [False, True]  # once on the bootstrap next states without, once with
 
 
 def test_split_common_needs_the_same_first_module():
@@ -277,24 +278,32 @@ def test_split_common_needs_the_same_first_module():
     assert split_common(actor, _shared_trunk_nets()[1]) is None  # equal, not the same module
 
 
-def test_td1_targets_read_the_critic_only_where_the_recursion_bootstraps():
-    """Per-agent terminations and truncations anywhere in a 3-lane segment: the targets and
-    advantages equal TorchRL's ``TD1Estimator`` (which evaluates every next state), while the
-    critic sees, of the next states, only the segment's last step and the steps where some
-    agent was truncated."""
-    g, lanes, steps, n = "car", 3, 6, 4
-    actor, critic = _nets(g)
+def _agents_segment(g: str = "car", lanes: int = 3, steps: int = 6, n: int = 4):
+    """A multi-agent segment with per-agent terminations and truncations anywhere, lane 0
+    without truncations, and a validity mask with about a fifth of the entries empty."""
     gen = torch.Generator().manual_seed(3)
     obs = torch.randn(lanes, steps, n, 2, generator=gen)
     next_obs = torch.randn(lanes, steps, n, 2, generator=gen)
     terminated = torch.rand(lanes, steps, n, 1, generator=gen) < 0.15
     truncated = (torch.rand(lanes, steps, n, 1, generator=gen) < 0.1) & ~terminated
     truncated[0] = False  # lane 0: no truncation, only its last step bootstraps
-    td = TensorDict({g: {"observation": obs, "action": torch.randint(N_ACT, (lanes, steps, n))},
+    mask = torch.rand(lanes, steps, n, generator=gen) > 0.2
+    action = torch.randint(N_ACT, (lanes, steps, n), generator=gen)
+    td = TensorDict({g: {"observation": obs, "action": action, "mask": mask},
                      "next": {g: {"observation": next_obs,
                                   "reward": torch.randn(lanes, steps, n, 1, generator=gen),
                                   "done": terminated | truncated, "terminated": terminated}}},
                     batch_size=[lanes, steps])
+    return td, truncated
+
+
+def test_td1_returns_read_the_critic_only_where_the_recursion_bootstraps():
+    """The targets and advantages equal TorchRL's ``TD1Estimator`` (which evaluates every next
+    state), while the critic sees, of the next states, only the segment's last step and the
+    steps where some agent was truncated."""
+    g = "car"
+    td, truncated = _agents_segment(g)
+    actor, critic = _nets(g)
     reference = TD1Estimator(gamma=GAMMA, value_network=critic)
     reference.set_keys(value=(g, "state_value"), reward=(g, "reward"), done=(g, "done"),
                        terminated=(g, "terminated"), advantage=(g, "advantage"),
@@ -306,12 +315,59 @@ def test_td1_targets_read_the_critic_only_where_the_recursion_bootstraps():
     seen: list[torch.Tensor] = []
     critic.register_forward_hook(
         lambda module, args, out: seen.append(args[0].get((g, "observation"))))
-    got = td.clone()
-    loss._td1_targets(got)
+    got = loss._td1_entries(td.clone())
     for key in ("value_target", "advantage", "state_value"):
         torch.testing.assert_close(got[g, key], expected[g, key])
     rows = truncated.flatten(2).any(-1)
     rows[:, -1] = True
-    assert len(seen) == 2 and seen[0].shape == obs.shape  # every state, then the bootstraps
-    assert seen[1].shape == (int(rows.sum()), n, 2) and int(rows.sum()) < lanes * steps
-    torch.testing.assert_close(seen[1], next_obs[rows])
+    obs, next_obs = td[g, "observation"], td["next", g, "observation"]
+    assert len(seen) == 2  # the bootstraps, then every state
+    assert seen[0].shape == (int(rows.sum()), 4, 2) and int(rows.sum()) < 3 * 6
+    torch.testing.assert_close(seen[0], next_obs[rows])
+    assert seen[1].shape == obs.shape
+
+
+@pytest.mark.parametrize("agents", [False, True])
+@pytest.mark.parametrize("reduction", ["mean", "sum"])
+def test_the_critic_runs_once_over_the_states_with_the_losses_and_gradients_of_torchrls_a2c(
+        agents, reduction):
+    """The TD(1) path evaluates ``V(s_i)`` once, with gradients, for both the advantage and the
+    critic's loss (and the bootstrap next states without); its losses and gradients equal
+    TorchRL's ``A2CLoss`` with its ``TD1Estimator``, which runs the critic on every next state
+    and again for its loss. Single-agent, and multi-agent with per-agent terminations,
+    truncations and empty slots."""
+    g = "car" if agents else None
+    td = _agents_segment(g)[0] if agents else _segment_td()
+    obs_key = (g, "observation") if agents else "observation"
+    results = {}
+    for which in ("ours", "torchrl"):
+        actor, critic = _nets(g)
+        calls: list[tuple[int, bool]] = []
+        for net in (actor.module[0], critic):  # the actor's logits module
+            net.register_forward_hook(lambda module, args, out, calls=calls: calls.append(
+                (args[0].get(obs_key).shape[:-1].numel(), torch.is_grad_enabled())))
+        options = dict(entropy_coeff=0.01, critic_coeff=0.5, loss_critic_type="l2",
+                       reduction=reduction)
+        if which == "ours":
+            loss = A3CLoss(actor, critic, group=g, **options)
+        else:
+            loss = A2CLoss(actor, critic, entropy_bonus=True, functional=False, **options)
+            if agents:
+                loss.set_keys(**{key: (g, entry) for key, entry in _GROUP_KEYS.items()})
+                loss.loss_mask_key = (g, "mask")
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+        out = loss(td.clone())
+        A3CLoss.total(out).backward()
+        grads = [p.grad.clone() for p in (*actor.parameters(), *critic.parameters())]
+        results[which] = (out, grads, calls)
+    (out_a, grads_a, calls_a), (out_b, grads_b, _) = results["ours"], results["torchrl"]
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(out_a[key], out_b[key])
+    for ga, gb in zip(grads_a, grads_b, strict=True):
+        torch.testing.assert_close(ga, gb)
+    # the bootstrap next states without gradients, then every state with them: the critic,
+    # then the actor's logits
+    states = td.get(obs_key).shape[:-1].numel()
+    assert not calls_a[0][1] and calls_a[1:] == [(states, True), (states, True)]
+    if not agents:  # the truncation at step 3 and the segment's end
+        assert calls_a[0][0] == 2

@@ -99,7 +99,9 @@ def test_a_raster_a3c_update_runs_the_shared_trunk_once_on_the_device(device):
         params = {id(p): p for p in [*actor.parameters(), *critic.parameters()]}.values()
         results.append((out, [p.grad.clone() for p in params], len(trunk_calls)))
     (whole, grads_whole, calls_whole), (shared, grads_shared, calls_shared) = results
-    assert (calls_whole, calls_shared) == (4, 2)
+    # whole nets: the bootstrap next states, the critic over the states, the actor's
+    # log-probabilities; shared: the bootstrap next states, then the states once
+    assert (calls_whole, calls_shared) == (3, 2)
     for key in ("loss_objective", "loss_critic", "loss_entropy"):
         torch.testing.assert_close(shared[key], whole[key])
     for gw, gs in zip(grads_whole, grads_shared, strict=True):

@@ -45,7 +45,7 @@ def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModu
                    critic_coeff=config.critic_coeff, loss_critic_type=config.loss_critic_type,
                    reduction=config.reduction, group=group or None)
     # n-step returns: with TD(1) the loss evaluates the critic on the segment's states and on
-    # the next states it bootstraps from alone (A3CLoss._td1_targets)
+    # the next states it bootstraps from alone (A3CLoss._td1_returns)
     loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma)
     return loss
 

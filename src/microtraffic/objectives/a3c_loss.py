@@ -5,14 +5,16 @@ Read it against Algorithm 4 of the reference:
 * line 18   ``R = 0 if s_t is terminal else V(s_t)``     -> the TD(1) estimator bootstraps the last
   step of the segment from ``V(s_{t})`` and cuts the recursion at a termination; a truncation
   bootstraps from ``V(s_next)`` (``done`` but not ``terminated``). Those are the only next
-  states whose value the recursion reads, so :meth:`A3CLoss._td1_targets` evaluates the critic
+  states whose value the recursion reads, so :meth:`A3CLoss._td1_returns` evaluates the critic
   on them alone (TorchRL's estimator evaluates it on every next state);
 * line 20   ``R = r_i + gamma * R``, backwards over the segment  -> ``value_target`` (TorchRL's
   ``TD1Estimator.value_estimate``);
 * line 21   ``dtheta_pi += grad log pi(a_i|s_i) (R - V(s_i))``    -> ``loss_objective`` (negated,
   since optimisers descend) with the advantage ``R - V(s_i)`` held constant;
 * line 22   ``dtheta_v += grad (R - V(s_i))^2``  -> ``loss_critic`` (squared error,
-  ``loss_critic_type="l2"``, times ``critic_coeff``);
+  ``loss_critic_type="l2"``, times ``critic_coeff``), on the same ``V(s_i)`` whose detached
+  copy is line 21's baseline: the critic runs once over the states (``A2CLoss`` runs it again
+  for its loss);
 * lines 24-25 (pushing into the global nets) live in :mod:`microtraffic.a3c`, not here.
 
 With ``reduction="sum"``, ``critic_coeff=1`` and ``entropy_coeff=0`` (``A3CConfig.paper()``)
@@ -40,7 +42,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from tensordict.utils import NestedKey
 from torchrl.modules.tensordict_module.probabilistic import SafeProbabilisticTensorDictSequential
 from torchrl.objectives import A2CLoss
-from torchrl.objectives.utils import ValueEstimators
+from torchrl.objectives.utils import ValueEstimators, distance_loss
 from torchrl.objectives.value import TD1Estimator
 
 __all__ = ["A3CLoss", "split_common", "check_loss_options", "ENTROPY_COEFF", "CRITIC_COEFF",
@@ -74,6 +76,9 @@ def check_loss_options(*, entropy_coeff: float, critic_coeff: float, loss_critic
     if not critic_coeff >= 0:
         raise ValueError(f"critic_coeff={critic_coeff!r}; expected >= 0")
 
+
+# where _td1_entries leaves V(s_i) with its gradient for loss_critic (private to this module)
+_GRADED_VALUE = "_a3c_graded_state_value"
 
 _Parts = tuple[TensorDictModuleBase, TensorDictModuleBase, TensorDictModuleBase]
 
@@ -196,35 +201,34 @@ class A3CLoss(A2CLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # type: ignore[override]
         """Compute ``loss_objective``, ``loss_critic``, ``loss_entropy`` and ``entropy``."""
         tensordict = self._broadcast_done(tensordict.copy())
+        keys = self.tensor_keys
+        given = keys.advantage in tensordict.keys(True)
+        if not given and type(self.value_estimator) is TD1Estimator \
+                and not self.value_estimator.shifted:
+            return super().forward(self._td1_entries(tensordict))
         if self.common is not None:
             self.common(tensordict)  # with gradients: both heads' losses reach it, one backward
-        if self.tensor_keys.advantage in tensordict.keys(True):
-            pass  # given: nothing to estimate
-        elif type(self.value_estimator) is TD1Estimator and not self.value_estimator.shifted:
-            self._td1_targets(tensordict)
-        elif self.common is not None:
+        if not given and self.common is not None:
             with torch.no_grad():  # the next states' features, for V(s') in the targets
                 self.common(tensordict.get("next"))
             # the advantage is a constant of the policy gradient (line 21): estimated on
             # detached features (TorchRL's estimators keep the gradient of their inputs), or it
             # would reach the trunk through them
             estimated = self.value_estimator(tensordict.detach())
-            keys = self.tensor_keys
             for key in (keys.advantage, keys.value_target, keys.value):
                 tensordict.set(key, estimated.get(key))
         return super().forward(tensordict)
 
-    def _td1_targets(self, tensordict: TensorDictBase) -> None:
-        """Lines 18-20 with the critic evaluated on the states the recursion reads: every
-        ``s_i`` (for the advantage ``R - V(s_i)``) and, of the next states, only those at the
-        segment's end and after a truncation (the rows of ``[*batch, time]`` where any agent's
-        recursion bootstraps). The recursion itself is TorchRL's ``TD1Estimator``."""
+    def _td1_returns(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Lines 18-20: the n-step returns ``R``, with the critic evaluated on the only next
+        states the recursion reads, those at the segment's end and after a truncation (the rows
+        of ``[*batch, time]`` where any agent's recursion bootstraps). The recursion itself is
+        TorchRL's ``TD1Estimator``."""
         keys = self.tensor_keys
         estimator = self.value_estimator
         critic = self.critic_network
         first = self.common if self.common is not None else critic  # what a next state feeds
-        with torch.no_grad():  # the advantage and the target are constants of the losses
-            value = critic(tensordict.select(*critic.in_keys).detach()).get(keys.value)
+        with torch.no_grad():  # the targets are constants of the losses
             time_dim = estimator._get_time_dim(None, tensordict)
             done = tensordict.get(("next", estimator.tensor_keys.done))
             terminated = tensordict.get(("next", estimator.tensor_keys.terminated), done)
@@ -233,13 +237,41 @@ class A3CLoss(A2CLoss):
             bootstrap = tensordict.get("next").select(*first.in_keys)[rows]
             if self.common is not None:
                 self.common(bootstrap)
-            next_value = torch.zeros_like(value)
-            next_value[rows] = critic(bootstrap).get(keys.value)
-            target = estimator.value_estimate(tensordict, next_value=next_value,
-                                              time_dim=time_dim)
+            bootstrap_value = critic(bootstrap).get(keys.value)
+            reward = tensordict.get(("next", estimator.tensor_keys.reward))
+            next_value = bootstrap_value.new_zeros(reward.shape)
+            next_value[rows] = bootstrap_value
+            return estimator.value_estimate(tensordict, next_value=next_value, time_dim=time_dim)
+
+    def _td1_entries(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """What ``A2CLoss`` reads for lines 21-22: the returns, and ``V(s_i)`` run once, with
+        gradients, since line 22 differentiates it and its detached copy is line 21's baseline
+        (``A2CLoss`` would run the critic again for its loss)."""
+        keys = self.tensor_keys
+        target = self._td1_returns(tensordict)
+        if self.common is not None:
+            self.common(tensordict)  # with gradients: both heads' losses reach it, one backward
+        critic = self.critic_network
+        reuse = not (self.clip_value or self.functional)  # else A2CLoss's own loss_critic
+        with torch.set_grad_enabled(reuse and torch.is_grad_enabled()):
+            graded = critic(tensordict.select(*critic.in_keys)).get(keys.value)
+        value = graded.detach()
         tensordict.set(keys.value, value)
         tensordict.set(keys.advantage, target - value)
         tensordict.set(keys.value_target, target)
+        if reuse:
+            tensordict.set(_GRADED_VALUE, graded)
+        return tensordict
+
+    def loss_critic(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, Any]:
+        """Line 22 on the values :meth:`_td1_entries` computed with gradients; ``A2CLoss``'s
+        own (another critic forward) where they are absent or values are clipped."""
+        graded = tensordict.get(_GRADED_VALUE, None)
+        if graded is None:
+            return super().loss_critic(tensordict)
+        target = tensordict.get(self.tensor_keys.value_target)
+        loss = distance_loss(target, graded, loss_function=self.loss_critic_type)
+        return (loss if self.critic_coeff is None else self.critic_coeff * loss), None
 
     @staticmethod
     def total(losses: TensorDictBase) -> torch.Tensor:
