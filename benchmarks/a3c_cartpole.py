@@ -11,31 +11,43 @@ printed. Methods:
 * ``sb3-a2c``: Stable-Baselines3's ``A2C("MlpPolicy")`` with its defaults (8 envs, n_steps 5,
   RMSprop 7e-4), the tool most users would reach for.
 
-Usage: ``python benchmarks/a3c_cartpole.py [--seeds 0 1 2] [--max-seconds 240]``.
+Usage: ``python benchmarks/a3c_cartpole.py [--seeds 0 1 2 3 4] [--max-seconds 240]``. Every
+learner runs with one torch thread (one core each; the A3C workers set it themselves).
 
 Measured on the development VM (2 vCPUs, Linux 6.18, torch 2.13.0 CPU, nothing else running),
-seeds 0-2, medians:
+``--max-seconds 150``, seeds 0-4, medians (every run solved; seconds from the call, process
+start-up included, so frames/s of the short runs counts the start-up too):
 
 ==============  =========  =========  ==========
 method          seconds    frames     frames/s
 ==============  =========  =========  ==========
-a3c-1           40.6       127,360    3,138
-a3c-2           50.4       347,560    6,152
-torchrl-a2c     19.5       67,760     3,376
-sb3-a2c         13.9       104,936    7,421
+a3c-1           40.6       127,600    2,935
+a3c-2           15.6       60,040     4,171
+torchrl-a2c     23.4       67,760     2,886
+sb3-a2c         16.1       102,896    6,395
 ==============  =========  =========  ==========
 
-Ratios: a3c-2 / sb3-a2c time 3.63 (target <= 1.0: missed); a3c-2 / a3c-1 frames/s 1.96
-(target >= 1.6: met). Two workers double the throughput, but in this run they needed about
-2.7x the frames of one worker to reach the "solved" bar on training returns (347k vs 127k;
-per seed 105k/348k/376k against 32k/127k/175k), so the wall clock does not improve. What to
-try next: a smaller learning rate per worker, more lanes per worker (the per-step cost barely
-grows with lanes), and measuring the spread over more seeds.
+Per seed, seconds to solve: a3c-1 40.6 / 104.0 / 24.3 / 29.6 / 45.0, a3c-2 12.6 / 17.1 / 15.4
+/ 15.6 / 36.0, sb3-a2c 17.8 / 16.1 / 17.0 / 13.7 / 9.0. Against the throughput issue's
+targets (the ratios this script prints):
+
+* one worker's frames/s at least SB3's: 0.46, missed;
+* two workers at least 1.8x one worker's frames/s: 1.42, missed (two-worker runs are short, so
+  the start-up of two processes weighs on their frames/s);
+* two workers needing no more frames to solve than one: 0.47, met (60k against 128k; in the
+  3-seed run before, 2.7x);
+* two workers' median time to solve at most half of SB3's: 0.97, missed (15.6 against 16.1 s;
+  3.63 in the 3-seed run before).
+
+The run before (seeds 0-2, the older loss that ran the critic over every next state and twice
+over the states): a3c-1 40.6 s, 127,360 frames, 3,138 frames/s; a3c-2 50.4 s, 347,560
+frames, 6,152 frames/s; torchrl-a2c 19.5 s; sb3-a2c 13.9 s, 7,421 frames/s (the baselines then
+with torch's default two threads, one core each since).
 
 Profile of one worker's segment (8 lanes x 5 steps = 40 frames, 1 thread, this machine):
 collection about 8 ms (TorchRL ``Collector``: policy forward about 0.9 ms a step, of which the
 ``ProbabilisticActor`` plumbing is most; ``GymWrapper`` step about 0.9 ms; partial reset about
-0.4 ms), loss about 2.4 ms (``A2CLoss`` runs the critic on s and s' and the actor again),
+0.4 ms), loss about 2.4 ms (then: ``A2CLoss`` ran the critic on s and s' and again),
 backward 0.5 ms, gradient push + shared Adam step 0.8 ms, weight copy 0.1 ms. The per-step cost
 barely grows with the number of lanes (16 lanes cost about 1.1x the time of 8), so lanes per
 worker are the cheapest speed-up; the per-segment costs are paid once per update.
@@ -169,7 +181,7 @@ def summarise(runs: list[Run]) -> dict[str, dict[str, float]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--max-seconds", type=float, default=240.0)
     parser.add_argument("--max-frames", type=int, default=1_000_000)
     parser.add_argument("--methods", nargs="+",
@@ -184,9 +196,14 @@ def main() -> None:
         "sb3-a2c": run_sb3_a2c,
     }
     runs = []
+    threads = torch.get_num_threads()
     for seed in args.seeds:
         for method in args.methods:
-            run = runners[method](seed, args.max_seconds, args.max_frames)
+            torch.set_num_threads(1)  # one core per learner, as each A3C worker has
+            try:
+                run = runners[method](seed, args.max_seconds, args.max_frames)
+            finally:
+                torch.set_num_threads(threads)
             runs.append(run)
             print(f"  {run.method:12s} seed {seed}: {'solved' if run.solved else 'NOT solved'} "
                   f"in {run.seconds:6.1f} s, {run.frames:8d} frames, {run.fps:7.0f} frames/s",
@@ -204,11 +221,13 @@ def main() -> None:
             return table[a][key] / table[b][key]
         return None
 
-    print("\nratios (same run):")
+    print("\nratios (same run; the throughput issue's targets):")
     for label, value, target in [
-        ("a3c-2 time / sb3-a2c time", ratio("a3c-2", "sb3-a2c", "seconds"), "<= 1.0"),
+        ("a3c-1 frames/s / sb3-a2c frames/s", ratio("a3c-1", "sb3-a2c", "fps"), ">= 1.0"),
+        ("a3c-2 frames/s / a3c-1 frames/s", ratio("a3c-2", "a3c-1", "fps"), ">= 1.8"),
+        ("a3c-2 frames / a3c-1 frames", ratio("a3c-2", "a3c-1", "frames"), "<= 1.0"),
+        ("a3c-2 time / sb3-a2c time", ratio("a3c-2", "sb3-a2c", "seconds"), "<= 0.5"),
         ("a3c-2 time / torchrl-a2c time", ratio("a3c-2", "torchrl-a2c", "seconds"), ""),
-        ("a3c-2 frames/s / a3c-1 frames/s", ratio("a3c-2", "a3c-1", "fps"), ">= 1.6"),
         ("a3c-2 frames / sb3-a2c frames", ratio("a3c-2", "sb3-a2c", "frames"), ""),
     ]:
         if value is not None:

@@ -167,7 +167,7 @@ two runs each, in turns (before / after, lane-steps/s of one training worker): 1
 0.7): within the noise of these runs, the loop is as far from its target as before.
 
 The loss's TD(1) targets with the critic evaluated only on the next states the recursion reads
-(``A3CLoss._td1_targets``: the segment's last step and the steps after a truncation, about a
+(``A3CLoss._td1_returns``: the segment's last step and the steps after a truncation, about a
 tenth of them, where TorchRL's ``TD1Estimator`` evaluates every next state and stacks the two
 copies first; the recursion is still TorchRL's). Measured against the commit before
 (``git worktree add ../before 0a57aa4``), on a busier machine than the rows above (load average
@@ -179,6 +179,16 @@ the next states went through the paper's convolutional trunk too, ``bench_traini
 agent-steps/s (1.41-1.45x). In features mode a 64-lane segment's loss and backward (35-42 ms)
 and the loop's rows moved less than these runs' noise (``--loop-only`` rows varied up to 2x
 between runs of the same checkout on this machine): the loop stays short of its 0.7.
+
+The critic run once over a segment's states (its values for the advantage keep their gradient
+for the critic's loss, where ``A2CLoss.loss_critic`` ran it a second time), against the commit
+before, fresh processes of both checkouts in turns, idle machine: loss and backward of one
+64-lane segment 25.9, 29.8 -> 23.0, 22.1 ms (medians of 5 x 40 calls). ``--loop-only --quick
+--no-peers --threads 1``, three rounds each in turns, one training worker's lane-steps/s
+before / after: 142, 142, 179 / 140, 155, 168 at 1 lane; 555, 599, 631 / 509, 641, 579 at 4;
+1,898, 2,031, 2,096 / 1,568, 2,035, 1,998 at 16; 5,305, 5,175, 5,698 / 5,231, 5,891, 5,257
+at 64; the ratio to the env step 0.54-0.97 before and 0.54-0.75 after: again within the noise
+of these rows, and the loop's median ratio (0.63 / 0.64) is short of its 0.7.
 
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and

@@ -255,6 +255,27 @@ def test_leader_braking_adds_one_feature_and_is_refused_without_features():
         envs.make("roundabout", obs_mode="raster", leader_braking=True)
 
 
+def test_tailgate_term_prices_following_closer_than_a_comfortable_stop():
+    """The term reads the braking needed behind the leader after the step (the feature of
+    ``leader_braking``, / 3) past IDM's comfortable 2 m/s^2; a weight prices it in the reward."""
+    env = envs.make("roundabout", num_envs=2, seed=0, leader_braking=True,
+                    reward_weights={"tailgate": 0.5})
+    rollout = env.rollout(150, break_when_any_done=False)  # random actions: close following
+    acted, td = rollout["car", "mask"], rollout["next", "car"]
+    feature = td["observation"][..., OWN_FEATURES]  # of the vehicle that acted, unless respawned
+    fresh = td["is_init"].squeeze(-1)
+    m = acted & ~fresh & (feature < 1)  # the feature is clipped at 3 m/s^2
+    tailgate = td["reward_terms", "tailgate"].squeeze(-1)
+    torch.testing.assert_close(tailgate[m], -((3 * feature[m] - 2) / 2).clamp(0, 1))
+    assert (tailgate[m] < 0).any() and (tailgate[m] == 0).any()  # both sides were exercised
+    assert (tailgate[acted & ~fresh & (feature >= 1)] < 0).all()
+    assert (tailgate[~acted] == 0).all()  # empty slots pay nothing
+    terms = td["reward_terms"]
+    weights = {**NEUTRAL_WEIGHTS, "tailgate": 0.5}
+    torch.testing.assert_close(td["reward"], sum(weights[t] * terms[t] for t in REWARD_TERMS))
+    assert NEUTRAL_WEIGHTS["tailgate"] == 0  # priced only where a style or the env's weights say
+
+
 def test_world_horizon_truncates_the_root():
     env = envs.make("roundabout", num_envs=2, seed=0, max_steps=5)
     td = env.rollout(5, break_when_any_done=False)

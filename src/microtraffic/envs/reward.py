@@ -15,6 +15,11 @@ signed terms, so the reward is a weighted sum with non-negative weights:
 * ``slow``: ``-min(max(v_target - v, 0) / v_target, 1)``, the same measure counted only below the
   target: a weight on it makes lost time cost more than speeding (neutral weight 0; the driving
   style raises it with aggressiveness).
+* ``tailgate``: ``-min(max(b - b_c, 0) / b_c, 1)`` for a vehicle that drove in the step, where
+  ``b`` is the braking it would need to stop behind its leader should the leader brake
+  (:func:`~microtraffic.sim.features.braking_to_leader`) and ``b_c`` IDM's comfortable
+  deceleration, 2 m/s^2: following closer than a comfortable stop allows costs before the
+  rear-end crash does, which is otherwise the only signal (neutral weight 0).
 
 :func:`combine` is the only place where terms and weights meet. Weights are the env's
 (``reward_weights``, default :data:`NEUTRAL_WEIGHTS`), or per vehicle where an input carries
@@ -31,10 +36,11 @@ from torch import Tensor
 
 from microtraffic.sim.world import StepOutput
 
-__all__ = ["REWARD_TERMS", "NEUTRAL_WEIGHTS", "MIN_TARGET_SPEED", "reward_terms", "combine"]
+__all__ = ["REWARD_TERMS", "NEUTRAL_WEIGHTS", "MIN_TARGET_SPEED", "COMFORT_BRAKE", "reward_terms",
+           "combine"]
 
 REWARD_TERMS: tuple[str, ...] = ("goal", "crash", "danger", "yield_violation", "indecision",
-                                 "speed", "slow")
+                                 "speed", "slow", "tailgate")
 NEUTRAL_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
@@ -43,16 +49,24 @@ NEUTRAL_WEIGHTS: dict[str, float] = {
     "indecision": 0.01,
     "speed": 0.01,
     "slow": 0.0,
+    "tailgate": 0.0,
 }
 MIN_TARGET_SPEED = 0.1  # m/s: floor of the target speed in the speed term's denominator
+COMFORT_BRAKE = 2.0  # m/s^2: IDM's comfortable deceleration (agents.IDMParams.comfort_brake)
 
 
-def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor) -> dict[str, Tensor]:
-    """The signed terms ``[E, N]`` of a step (see the module docstring)."""
+def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor,
+                 needed_braking: Tensor | None = None) -> dict[str, Tensor]:
+    """The signed terms ``[E, N]`` of a step (see the module docstring); ``needed_braking``
+    (m/s^2, ``[E, N]``) is the braking behind the leader after the step, ``None`` for an env
+    that does not measure it (its ``tailgate`` term is then 0)."""
     target = target_speed.clamp_min(MIN_TARGET_SPEED)
     off_target = -((speed - target).abs() / target).clamp_max(1.0)
     below_target = -((target - speed).clamp_min(0.0) / target).clamp_max(1.0)
     zeros = torch.zeros_like(off_target)
+    tailgate = zeros if needed_braking is None else torch.where(
+        out.acted, -((needed_braking - COMFORT_BRAKE).clamp_min(0.0) / COMFORT_BRAKE)
+        .clamp_max(1.0), zeros)
     return {
         "goal": out.arrived.float(),
         "crash": -out.crashed.float(),
@@ -61,6 +75,7 @@ def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor) -> dict[s
         "indecision": -out.standing.float(),
         "speed": torch.where(out.acted, off_target, zeros),
         "slow": torch.where(out.acted, below_target, zeros),
+        "tailgate": tailgate,
     }
 
 

@@ -33,7 +33,7 @@ from microtraffic.envs import passive
 from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS, combine, reward_terms
 from microtraffic.sim import layouts
 from microtraffic.sim.draw import top_view
-from microtraffic.sim.features import OWN_STATE, features, num_features, numeric
+from microtraffic.sim.features import OWN_STATE, braking_to_leader, features, num_features, numeric
 from microtraffic.sim.layouts import RoundaboutDraw
 from microtraffic.sim.network import Network, RoadNetwork, union
 from microtraffic.sim.world import World, WorldConfig
@@ -379,7 +379,9 @@ class TrafficEnv(EnvBase):
         w = self.world
         accel = self._accelerations(tensordict)
         out = w.step(accel)
-        terms = reward_terms(out, w.v, w.target_speed)
+        it = w.interaction
+        needed = braking_to_leader(w.v, it.leader_gap, it.leader_speed)
+        terms = reward_terms(out, w.v, w.target_speed, needed)
         reward = combine(terms, self._weights(tensordict))
         root_trunc = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         truncated = out.timed_out

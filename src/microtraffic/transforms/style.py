@@ -9,6 +9,7 @@ rewarded for its own personality:
     reward = w_goal * goal + w_crash * crash
              + (1 - aggressiveness) * (w_danger * danger + w_yield * yield_violation)
              + w_indecision * indecision + w_speed * speed + aggressiveness * w_slow * slow
+             + w_tailgate * tailgate
 
 where the env's ``speed`` term, ``-min(|v - v_target| / v_target, 1)``, and its ``slow`` term
 (the same, counted only below the target) are measured against the vehicle's own
@@ -60,6 +61,7 @@ DEFAULT_WEIGHTS: dict[str, float] = {
     "indecision": 0.01,
     "speed": 0.02,
     "slow": 0.0,
+    "tailgate": 0.0,
 }
 # the terms whose weight falls as aggressiveness rises, and those whose weight rises with it
 CAUTION_TERMS = ("danger", "yield_violation")

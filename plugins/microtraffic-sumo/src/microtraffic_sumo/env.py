@@ -70,7 +70,7 @@ from microtraffic import plugins
 from microtraffic.agents.typologies import Typology, validate_actions
 from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS, combine, reward_terms
 from microtraffic.envs.traffic import INFO_FLAGS, INFO_VALUES, resolve_typology
-from microtraffic.sim.features import features, num_features
+from microtraffic.sim.features import braking_to_leader, features, num_features
 from microtraffic.sim.network import DIVERGE
 from microtraffic.sim.world import StepOutput, WorldConfig
 from microtraffic.transforms.style import DEFAULT_RANGES
@@ -868,7 +868,8 @@ class SumoEnv(EnvBase):
         out = StepOutput(acted=acted, is_init=spawned, arrived=arrived, crashed=crashed,
                          timed_out=timed_out, danger=danger, yield_violation=violation,
                          standing=standing, travel_time=travel, entry_gap=entry_gap)
-        terms = reward_terms(out, st.v, st.target_speed)
+        needed = braking_to_leader(st.v, it.leader_gap, it.leader_speed)
+        terms = reward_terms(out, st.v, st.target_speed, needed)
         reward = combine(terms, self._weights(tensordict))
         root_trunc = torch.zeros(1, 1, dtype=torch.bool)
         root_term = torch.zeros(1, 1, dtype=torch.bool)
