@@ -398,12 +398,14 @@ class TrafficEnv(EnvBase):
             flags={"arrived": out.arrived, "crashed": out.crashed, "timed_out": out.timed_out},
             values={"speed": w.v, "travel_time": out.travel_time, "entry_gap": out.entry_gap},
             root_truncated=root_trunc,
+            needed_braking=needed,
         )
         self._last = td.exclude(*[(g, "reward") for g in self.groups])
         return td
 
     def _output(self, *, is_init, terms, reward, terminated, truncated, flags, values,
-                root_truncated, advance: bool = True) -> TensorDictBase:
+                root_truncated, advance: bool = True,
+                needed_braking: torch.Tensor | None = None) -> TensorDictBase:
         w = self.world
         E, dev = self.num_envs, self.device
         # ``present``: a vehicle is in the slot in this step (one that ends now included), so
@@ -412,8 +414,8 @@ class TrafficEnv(EnvBase):
         # its end is masked unless a new vehicle spawned there.
         present, valid = w.active, w.alive()
         if self.obs_mode == "features":
-            obs = self._features = features(w, self.neighbours,
-                                            leader_braking=self.leader_braking)
+            obs = self._features = features(w, self.neighbours, leader_braking=self.leader_braking,
+                                            needed_braking=needed_braking)
             pixels = None
         else:
             obs = numeric(w)

@@ -208,15 +208,15 @@ class A3CLoss(A2CLoss):
             return super().forward(self._td1_entries(tensordict))
         if self.common is not None:
             self.common(tensordict)  # with gradients: both heads' losses reach it, one backward
-        if not given and self.common is not None:
-            with torch.no_grad():  # the next states' features, for V(s') in the targets
-                self.common(tensordict.get("next"))
-            # the advantage is a constant of the policy gradient (line 21): estimated on
-            # detached features (TorchRL's estimators keep the gradient of their inputs), or it
-            # would reach the trunk through them
-            estimated = self.value_estimator(tensordict.detach())
-            for key in (keys.advantage, keys.value_target, keys.value):
-                tensordict.set(key, estimated.get(key))
+            if not given:
+                with torch.no_grad():  # the next states' features, for V(s') in the targets
+                    self.common(tensordict.get("next"))
+                # the advantage is a constant of the policy gradient (line 21): estimated on
+                # detached features (TorchRL's estimators keep the gradient of their inputs),
+                # or it would reach the trunk through them
+                estimated = self.value_estimator(tensordict.detach())
+                for key in (keys.advantage, keys.value_target, keys.value):
+                    tensordict.set(key, estimated.get(key))
         return super().forward(tensordict)
 
     def _td1_returns(self, tensordict: TensorDictBase) -> torch.Tensor:

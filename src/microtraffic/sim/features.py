@@ -81,9 +81,11 @@ def _time_to(dist: Tensor, speed: Tensor, t_ref: float) -> Tensor:
 
 
 def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0,
-             t_ref: float = 10.0, leader_braking: bool = False) -> Tensor:
+             t_ref: float = 10.0, leader_braking: bool = False,
+             needed_braking: Tensor | None = None) -> Tensor:
     """Feature observation ``[E, N, num_features(k, leader_braking)]`` (zeros for empty
-    slots)."""
+    slots); ``needed_braking`` is :func:`braking_to_leader` of this world where the caller
+    has it already (the env's reward reads it too), else it is computed here."""
     it = world.interaction
     E, N = world.E, world.N
     # next conflict point ahead on the own route (static: from the route's own table)
@@ -110,7 +112,8 @@ def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0
         state["age"],
     ]
     if leader_braking:
-        needed = braking_to_leader(world.v, it.leader_gap, it.leader_speed)
+        needed = (braking_to_leader(world.v, it.leader_gap, it.leader_speed)
+                  if needed_braking is None else needed_braking)
         own.append((needed / A_REF).clamp(0.0, 1.0))
     # neighbours: for each j, the conflict with the smallest own distance
     if d_pt.shape[-1] == 1:
