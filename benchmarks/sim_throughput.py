@@ -190,6 +190,14 @@ before / after: 142, 142, 179 / 140, 155, 168 at 1 lane; 555, 599, 631 / 509, 64
 at 64; the ratio to the env step 0.54-0.97 before and 0.54-0.75 after: again within the noise
 of these rows, and the loop's median ratio (0.63 / 0.64) is short of its 0.7.
 
+Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
+``dynamic=False``) of the relation pass, the features and the step's events as three functions
+took a 16-lane step of the recipe's env from 5.64 to 4.86 ms (1.16x; 4.5 s of compiling at the
+start, in every worker), timed as ``bench_recipe_env`` times it, 500 steps. ``World.step``
+compiled whole split into 8 graphs (the crash test's data-dependent ``nonzero``, the random
+draws) and was slower than eager: 7.89 against 4.32 ms at 1 lane. Neither comes near the 3x
+per-call cut, which needs fewer ops per step rather than faster ones.
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.

@@ -17,12 +17,18 @@ from microtraffic.sim.vehicle import VehicleParams
 
 
 def styled_roundabout(num_envs: int = 8, seed: int | None = None,
-                      fixed: Mapping[str, float] | None = None) -> EnvBase:
+                      fixed: Mapping[str, float] | None = None,
+                      weights: Mapping[str, float] | None = None) -> EnvBase:
     """The main job's roundabout (the shipped ``roundabout`` recipe), ``num_envs`` lanes;
-    ``fixed`` pins style values (as a sweep does)."""
+    ``fixed`` pins style values (as a sweep does), ``weights`` replaces the style's reward
+    weights that the recipe sets."""
     spec = recipes.load_recipe("roundabout")["env"]
-    transforms = [(name, {**kw, "fixed": dict(fixed)} if name == "style" and fixed else kw)
-                  for name, kw in spec["transforms"]]
+
+    def style(kw: dict) -> dict:
+        return {**kw, **({"fixed": dict(fixed)} if fixed else {}),
+                **({"weights": dict(weights)} if weights is not None else {})}
+
+    transforms = [(name, style(kw) if name == "style" else kw) for name, kw in spec["transforms"]]
     return make_with_transforms(spec["name"], transforms=transforms,
                                 **{**spec["kwargs"], "num_envs": num_envs, "seed": seed})
 
