@@ -72,9 +72,8 @@ def test_a_short_roundabout_run_learns_what_no_constant_driver_can(test_seed):
     safest = max(constants.values(), key=lambda m: m.positive_ratio)
     config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, gamma=0.98, total_frames=FRAMES,
                        seed=test_seed, checkpoint_interval=None)
-    trainer = A3C(functools.partial(styled_roundabout, 16, weights=WEIGHTS), traffic_actor_critic,
-                  config,
-                  progress=False, logger=None)
+    env_factory = functools.partial(styled_roundabout, 16, weights=WEIGHTS)
+    trainer = A3C(env_factory, traffic_actor_critic, config, progress=False, logger=None)
     actor = trainer.actors["car"]
     before = _speed_response(actor)  # the untrained policy: chance
     trainer.train()
