@@ -18,6 +18,8 @@ from torchrl.envs import EnvBase
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import OneHotCategorical
 
+from microtraffic.categorical_actor import CategoricalActor
+
 __all__ = [
     "ACTIVATIONS",
     "agent_groups",
@@ -43,11 +45,12 @@ def _actor(make_body: Callable[[int], nn.Module], obs_key: NestedKey, action_key
            action_spec: TensorSpec, batch_dims: int, prefix: tuple[str, ...] = ()
            ) -> ProbabilisticActor:
     """A TorchRL ``ProbabilisticActor`` over ``make_body(n_outputs)``: categorical logits for
-    discrete actions, a tanh-normal ``(loc, scale)`` for bounded continuous ones (its bounds
+    discrete actions (a :class:`~microtraffic.categorical_actor.CategoricalActor`, whose
+    forward is cheaper), a tanh-normal ``(loc, scale)`` for bounded continuous ones (its bounds
     without the env's batch dims, so they broadcast over a ``[batch, time]`` segment)."""
     key = lambda name: (*prefix, name) if prefix else name  # noqa: E731
     if isinstance(action_spec, (Categorical, OneHot)):
-        return ProbabilisticActor(
+        return CategoricalActor(
             TensorDictModule(make_body(action_spec.space.n), in_keys=[obs_key],
                              out_keys=[key("logits")]),
             in_keys={"logits": key("logits")},
