@@ -9,18 +9,20 @@ in rounds and each figure is the median of the rounds, in microseconds per call.
 
 Usage: ``python benchmarks/policy_forward.py [--rounds 7] [--calls 300]``. One torch thread.
 
-Measured on the development VM (2 vCPUs, Linux 6.18, torch 2.13.0 CPU, torchrl 0.14.1), nothing
-else running (load average 2.2 falling to 1.6 from the jobs before), ``python
-benchmarks/policy_forward.py``, microseconds per call:
+Measured on the development VM (2 vCPUs, Linux 6.18, torch 2.13.0 CPU, torchrl 0.14.1), idle
+machine (load average 0.2), ``python benchmarks/policy_forward.py``, microseconds per call:
 
 =================================  ===========  =======  ========
 case                               TorchRL      ours     speed-up
 =================================  ===========  =======  ========
-CartPole, 8 lanes                  829          509      1.63x
-roundabout, 1 lane x 8 cars        1,083        767      1.41x
-roundabout, 16 lanes x 8 cars      1,126        850      1.32x
-roundabout, 64 lanes x 8 cars      1,856        1,530    1.21x
+CartPole, 8 lanes                  476          280      1.70x
+roundabout, 1 lane x 8 cars        632          454      1.39x
+roundabout, 16 lanes x 8 cars      770          569      1.35x
+roundabout, 64 lanes x 8 cars      1,155        987      1.17x
 =================================  ===========  =======  ========
+
+(An earlier run just after other jobs, load average 2.2 falling to 1.6: 829 / 509, 1,083 / 767,
+1,126 / 850, 1,856 / 1,530, the same ratios within 0.05.)
 
 What is left of ours (cProfile, 16 lanes): the ``MultiAgentMLP`` about 60 % (its linear layers
 and tanh a third of that, TorchRL binding the shared parameters to the net with ``to_module``
