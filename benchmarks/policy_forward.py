@@ -22,7 +22,7 @@ roundabout, 64 lanes x 8 cars      1,155        987      1.17x
 =================================  ===========  =======  ========
 
 (An earlier run just after other jobs, load average 2.2 falling to 1.6: 829 / 509, 1,083 / 767,
-1,126 / 850, 1,856 / 1,530, the same ratios within 0.05.)
+1,126 / 850, 1,856 / 1,530: the same ratios within 0.07.)
 
 What is left of ours (cProfile, 16 lanes): the ``MultiAgentMLP`` about 60 % (its linear layers
 and tanh a third of that, TorchRL binding the shared parameters to the net with ``to_module``
