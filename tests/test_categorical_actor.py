@@ -112,6 +112,10 @@ def test_rejects_what_it_cannot_sample():
     net = TensorDictModule(nn.Linear(3, 2), ["observation"], ["loc"])
     with pytest.raises(TypeError, match="distribution_class"):
         CategoricalActor(net, in_keys=["loc"], out_keys=["action"], distribution_class=TanhNormal)
+    two_outputs = TensorDictModule(nn.Linear(3, 2), ["observation"], ["logits", "extra"])
+    with pytest.raises(TypeError, match="one in_key and one out_key"):
+        CategoricalActor(two_outputs, in_keys=["logits"], out_keys=["action"],
+                         distribution_class=torch.distributions.Categorical)
 
 
 def test_default_nets_use_it_and_checkpoints_keep_their_names():

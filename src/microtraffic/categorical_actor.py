@@ -2,7 +2,7 @@
 
 Why: the collector calls the policy once per env step, and TorchRL's generic forward (tensordict's
 dispatch wrappers, building a ``torch.distributions`` object, resolving the interaction type,
-the log-probability through the distribution) costs far more than the network itself on the
+the log-probability through the distribution) costs more than the network itself on the
 small batches an A3C worker steps (``benchmarks/policy_forward.py``). TorchRL has no lighter
 categorical actor, so :class:`CategoricalActor` writes by hand only that forward: the logits,
 a sample (``InteractionType.RANDOM``) or the mode (any deterministic type), and its
@@ -70,21 +70,21 @@ class CategoricalActor(ProbabilisticActor):
     def forward(self, *args: Any, **kwargs: Any) -> TensorDictBase:
         if len(args) != 1 or kwargs or not isinstance(args[0], TensorDictBase) or not self._fast():
             return super().forward(*args, **kwargs)
-        tensordict = args[0]
-        logits_module, dist_module = self.module[0], self.module[-1]
+        dist_module = self.module[-1]
+        mode = interaction_type() or dist_module.default_interaction_type
+        if mode is not InteractionType.RANDOM and mode not in _DETERMINISTIC:
+            return super().forward(*args)  # MEAN, MEDIAN: TorchRL's answer for a categorical
+        tensordict, logits_module = args[0], self.module[0]
         logits = logits_module.module(tensordict.get(logits_module.in_keys[0]))
         tensordict.set(logits_module.out_keys[0], logits)
         # as torch.distributions.Categorical: normalised logits, probabilities their softmax
         log_probs = logits - logits.logsumexp(-1, keepdim=True)
-        mode = interaction_type() or dist_module.default_interaction_type
         if mode is InteractionType.RANDOM:
             n = logits.shape[-1]
             flat = torch.multinomial(F.softmax(log_probs, -1).reshape(-1, n), 1, True)
             index = flat.reshape(logits.shape[:-1])
-        elif mode in _DETERMINISTIC:
-            index = log_probs.argmax(-1)
         else:
-            return super().forward(*args)
+            index = log_probs.argmax(-1)
         action = F.one_hot(index, logits.shape[-1]) if self._one_hot else index
         tensordict.set(dist_module.dist_sample_keys[0], action)
         tensordict.set(dist_module.log_prob_key, log_probs.gather(-1, index[..., None])[..., 0])
