@@ -190,6 +190,26 @@ before / after: 142, 142, 179 / 140, 155, 168 at 1 lane; 555, 599, 631 / 509, 64
 at 64; the ratio to the env step 0.54-0.97 before and 0.54-0.75 after: again within the noise
 of these rows, and the loop's median ratio (0.63 / 0.64) is short of its 0.7.
 
+The collector told the env's device (it cast the whole step tensordict to it, a copy of every
+entry, before each env step) and the shared MLP bound to its weights once
+(``microtraffic.shared_mlp``), against the commit before, three ``--loop-only --quick
+--no-peers --threads 1`` runs of each checkout in turns on the idle machine (load average
+0.5-1.0), one training worker's ratio to the env step:
+
+==========================  ================  ================
+lanes                       before            after
+==========================  ================  ================
+1                           0.68, 0.64, 0.69  0.77, 0.75, 0.77
+4                           0.65, 0.69, 0.64  0.73, 0.70, 0.74
+16                          0.63, 0.70, 0.66  0.75, 0.71, 0.70
+64 (the main job's)         0.65, 0.60, 0.55  0.64, 0.69, 0.59
+==========================  ================  ================
+
+The worker's lane-steps/s at 64 lanes: 5,900, 5,833, 5,564 before, 6,101, 6,231, 6,346 after.
+So the loop reaches its 0.7 at 1-16 lanes and stays short of it at 64, where a segment of 640
+lane-steps spends about 75 ms collecting (60 in the env step), 14 ms in the loss's forward
+and 7 ms in its backward, and a third of the loss and backward is the nets' ``torch.tanh``.
+
 Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
 ``dynamic=False``) of the relation pass, the features and the step's events as three functions
 took a 16-lane step of the recipe's env from 5.64 to 4.86 ms (1.16x; 4.5 s of compiling at the

@@ -19,6 +19,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import OneHotCategorical
 
 from microtraffic.categorical_actor import CategoricalActor
+from microtraffic.shared_mlp import SharedMultiAgentMLP
 
 __all__ = [
     "ACTIVATIONS",
@@ -146,9 +147,11 @@ def multiagent_mlp_actor_critic(
         action_spec = env.full_action_spec[action_key]
 
         def mlp(n_out: int, n_in: int = n_in, n_agents: int = n_agents) -> MultiAgentMLP:
-            return MultiAgentMLP(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
-                                 centralized=False, share_params=share_params,
-                                 num_cells=hidden, activation_class=act)
+            # the shared net binds its weights once, not on every call (microtraffic.shared_mlp)
+            cls = SharedMultiAgentMLP if share_params else MultiAgentMLP
+            return cls(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
+                       centralized=False, share_params=share_params, num_cells=hidden,
+                       activation_class=act)
 
         actor = _actor(mlp, obs_key, action_key, action_spec, len(env.batch_size),
                        prefix=(group,))
@@ -209,9 +212,10 @@ def raster_actor_critic(
 
         def ma_mlp(n_in: int, n_out: int, cells: Sequence[int] = (),
                    n_agents: int = n_agents) -> MultiAgentMLP:
-            return MultiAgentMLP(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
-                                 centralized=False, share_params=share_params,
-                                 num_cells=list(cells), activation_class=nn.ReLU)
+            cls = SharedMultiAgentMLP if share_params else MultiAgentMLP
+            return cls(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
+                       centralized=False, share_params=share_params, num_cells=list(cells),
+                       activation_class=nn.ReLU)
 
         conv = MultiAgentConvNet(n_agents=n_agents, centralized=False, share_params=share_params,
                                  in_features=channels, num_cells=[16, 32], kernel_sizes=[8, 4],

@@ -126,10 +126,13 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
     policy = actors[0] if len(actors) == 1 else TensorDictSequential(*actors)
     lanes = max(1, env.batch_size.numel())
     # the segment is consumed (loss, backward) before the next one is collected, so the
-    # collector may refill one preallocated tensordict in place; A3C needs no trajectory ids
+    # collector may refill one preallocated tensordict in place; A3C needs no trajectory ids.
+    # The local nets live on the env's device: saying so spares the collector a device cast
+    # (a copy of every entry) before each env step.
     collector = Collector(env, policy, frames_per_batch=config.n_steps * lanes, total_frames=-1,
-                          trust_policy=True, auto_register_policy_transforms=False,
-                          use_buffers=True, return_same_td=True, track_traj_ids=False)
+                          device=env.device, trust_policy=True,
+                          auto_register_policy_transforms=False, use_buffers=True,
+                          return_same_td=True, track_traj_ids=False)
     try:
         link.attach(learners)
         for learner in learners.values():
