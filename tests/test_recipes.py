@@ -18,7 +18,7 @@ def test_the_shipped_roundabout_recipe_is_the_main_job():
         "danger_time": 4.0, "layouts": 16, "leader_braking": True,
         "draw": {"arms": [3, 5], "radius": [10.0, 25.0], "arm_length": [30.0, 60.0],
                  "angle_jitter": 15.0, "demand": [720.0, 1440.0]}}
-    assert r["env"]["transforms"] == [["style", {"weights": {"crash": 5.0}}]]
+    assert r["env"]["transforms"] == [["style", {"weights": {"crash": 5.0, "slow": 0.02}}]]
     assert r["a3c"] == {"num_workers": 2, "n_steps": 10, "gamma": 0.98, "lr": 0.002, "seed": 0}
     assert r["budget"] == {"seconds": 240}
 
@@ -31,7 +31,8 @@ def test_train_with_a_recipe_and_flags_that_override_it(tmp_path):
     assert data["meta"]["recipe"] == "roundabout"
     assert data["meta"]["env"]["kwargs"]["num_envs"] == 2  # --env overrides the recipe
     assert data["meta"]["env"]["kwargs"]["danger_time"] == 4.0  # the rest is the recipe's
-    assert data["meta"]["env"]["transforms"] == [["style", {"weights": {"crash": 5.0}}]]
+    assert data["meta"]["env"]["transforms"] == [
+        ["style", {"weights": {"crash": 5.0, "slow": 0.02}}]]
     c = data["config"]
     assert (c["n_steps"], c["gamma"], c["num_workers"], c["seed"]) == (10, 0.98, 1, 5)
     assert (c["total_frames"], c["max_seconds"]) == (200, None)  # a budget flag replaces its
