@@ -206,7 +206,10 @@ lanes                       before            after
 ==========================  ================  ================
 
 The worker's lane-steps/s at 64 lanes: 5,900, 5,833, 5,564 before, 6,101, 6,231, 6,346 after.
-So the loop reaches its 0.7 at 1-16 lanes and stays short of it at 64, where a segment of 640
+Four more runs later the same hour (two of that checkout, two of the next, which names the nets'
+device and the env's apart, the same work per step) gave 0.71-0.77 at 1 lane, 0.68-0.69 at 4,
+0.69-0.70 at 16 and 0.54-0.59 at 64. So the loop reaches its 0.7 at 1 lane, sits at it within
+these rows' noise (0.65-0.75) at 4 and 16, and stays short of it at 64, where a segment of 640
 lane-steps spends about 75 ms collecting (60 in the env step), 14 ms in the loss's forward
 and 7 ms in its backward, and a third of the loss and backward is the nets' ``torch.tanh``.
 

@@ -8,6 +8,7 @@ one for bounded continuous actions. It is the picklable ``nets_factory`` the CLI
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
@@ -15,7 +16,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, MultiAgentMLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import OneHotCategorical
 
 from microtraffic.categorical_actor import CategoricalActor
@@ -107,6 +108,13 @@ def mlp_actor_critic(
     return actor, critic
 
 
+def _multiagent_mlp(*, share_params: bool, **kwargs: Any) -> MultiAgentMLP:
+    """A decentralised ``MultiAgentMLP``; with shared parameters the one that binds its
+    weights once, not on every call (:mod:`microtraffic.shared_mlp`)."""
+    cls = SharedMultiAgentMLP if share_params else MultiAgentMLP
+    return cls(centralized=False, share_params=share_params, **kwargs)
+
+
 def agent_groups(env: EnvBase) -> list[str]:
     """The env's agent groups: TorchRL's ``group_map`` if it has one, else the top-level
     entries of its action spec that hold an ``action`` (one group per typology)."""
@@ -131,8 +139,6 @@ def multiagent_mlp_actor_critic(
     Critics are decentralised: each agent's value sees only its own observation, as each A3C
     agent's does.
     """
-    from torchrl.modules import MultiAgentMLP
-
     act = _activation(activation)
     hidden = tuple(int(h) for h in hidden)
     nets: dict[str, tuple[ProbabilisticActor, ValueOperator]] = {}
@@ -147,11 +153,9 @@ def multiagent_mlp_actor_critic(
         action_spec = env.full_action_spec[action_key]
 
         def mlp(n_out: int, n_in: int = n_in, n_agents: int = n_agents) -> MultiAgentMLP:
-            # the shared net binds its weights once, not on every call (microtraffic.shared_mlp)
-            cls = SharedMultiAgentMLP if share_params else MultiAgentMLP
-            return cls(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
-                       centralized=False, share_params=share_params, num_cells=hidden,
-                       activation_class=act)
+            return _multiagent_mlp(n_agent_inputs=n_in, n_agent_outputs=n_out,
+                                   n_agents=n_agents, share_params=share_params,
+                                   num_cells=hidden, activation_class=act)
 
         actor = _actor(mlp, obs_key, action_key, action_spec, len(env.batch_size),
                        prefix=(group,))
@@ -194,7 +198,7 @@ def raster_actor_critic(
     ``ActorValueOperator``; the actor and critic returned are its policy and value operators).
     """
     from tensordict.nn import TensorDictSequential
-    from torchrl.modules import ActorValueOperator, MultiAgentConvNet, MultiAgentMLP
+    from torchrl.modules import ActorValueOperator, MultiAgentConvNet
 
     nets: dict[str, tuple[TensorDictModule, TensorDictModule]] = {}
     for group in agent_groups(env):
@@ -212,10 +216,9 @@ def raster_actor_critic(
 
         def ma_mlp(n_in: int, n_out: int, cells: Sequence[int] = (),
                    n_agents: int = n_agents) -> MultiAgentMLP:
-            cls = SharedMultiAgentMLP if share_params else MultiAgentMLP
-            return cls(n_agent_inputs=n_in, n_agent_outputs=n_out, n_agents=n_agents,
-                       centralized=False, share_params=share_params, num_cells=list(cells),
-                       activation_class=nn.ReLU)
+            return _multiagent_mlp(n_agent_inputs=n_in, n_agent_outputs=n_out,
+                                   n_agents=n_agents, share_params=share_params,
+                                   num_cells=list(cells), activation_class=nn.ReLU)
 
         conv = MultiAgentConvNet(n_agents=n_agents, centralized=False, share_params=share_params,
                                  in_features=channels, num_cells=[16, 32], kernel_sizes=[8, 4],

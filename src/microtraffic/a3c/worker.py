@@ -127,10 +127,13 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
     lanes = max(1, env.batch_size.numel())
     # the segment is consumed (loss, backward) before the next one is collected, so the
     # collector may refill one preallocated tensordict in place; A3C needs no trajectory ids.
-    # The local nets live on the env's device: saying so spares the collector a device cast
-    # (a copy of every entry) before each env step.
+    # Both devices named: unnamed, the collector casts every step's whole tensordict (a copy
+    # of every entry) even when they are the same, and given the nets' own device it runs the
+    # local policy itself, never a copy moved elsewhere (which the pulls would not update).
+    nets_device = learners[next(iter(learners))].params[0].device
     collector = Collector(env, policy, frames_per_batch=config.n_steps * lanes, total_frames=-1,
-                          device=env.device, trust_policy=True,
+                          policy_device=nets_device, storing_device=nets_device,
+                          env_device=env.device, trust_policy=True,
                           auto_register_policy_transforms=False, use_buffers=True,
                           return_same_td=True, track_traj_ids=False)
     try:
