@@ -8,8 +8,8 @@ PIP    := $(BIN)/python -m pip --disable-pip-version-check
 DEMO   ?= runs/demo
 DEMO_SECONDS ?= 240
 PRETRAIN_SECONDS ?= 1800
-# the shipped model's seed (docs/pretrained.md's ladder has the seed-0 run of the same recipe)
-PRETRAIN_SEED ?= 1
+# the shipped model's seed (docs/pretrained.md's ladder has the seed-1 run of the same recipe)
+PRETRAIN_SEED ?= 0
 # The main job's recipe (and the pretrained model's) is data: src/microtraffic/recipes/
 # roundabout.toml, read by `microtraffic train --recipe roundabout`, the benchmark and the tests.
 

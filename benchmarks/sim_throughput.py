@@ -213,6 +213,30 @@ these rows' noise (0.65-0.75) at 4 and 16, and stays short of it at 64, where a 
 lane-steps spends about 75 ms collecting (60 in the env step), 14 ms in the loss's forward
 and 7 ms in its backward, and a third of the loss and backward is the nets' ``torch.tanh``.
 
+Fewer ops in the world's step (both bumpers of a body through the route tables in one pass,
+both bumpers of the leader search in one, the crash test's bounding-circle reach and "other
+slot" mask made once, the entry gap in one ``where``, nothing placed when nobody is admitted,
+the random draws still taken): 691 -> 598 tensor calls per step of the
+main job's env at 1 lane (counted with a ``TorchFunctionMode``), the outputs the same bit for
+bit (120 steps at 1, 4 and 64 lanes) and a seeded one-worker run's final weights too.
+``bench_recipe_env`` of both checkouts in fresh processes, in turns, three rounds, idle
+machine, ms per step before -> after (timed with an early exit in the admission too, which
+rarely fired at these demands and cost 5 calls a step, so it was taken out after):
+
+=======  ===================  ===================  ==========
+lanes    before               after                speed-up
+=======  ===================  ===================  ==========
+1        3.95, 3.88, 3.81     3.51, 3.57, 3.52     1.10x
+4        4.45, 4.24, 3.94     3.77, 3.80, 3.80     1.12x
+16       4.71, 4.96, 4.61     4.66, 4.78, 4.51     1.01x
+64       7.05, 6.71, 6.80     6.30, 6.09, 6.53     1.08x
+=======  ===================  ===================  ==========
+
+(the speed-up of the rounds' medians). About a tenth, as the op count predicts; the 3x
+per-call cut stays missed: about 600 calls a step remain, 136 of them in the relation pass,
+59 in the features, 43 in the events, and TorchRL's step around them (the ``step_mdp`` copy
+of the root, the transforms' clones) is about a fifth of a 1-lane step in cProfile.
+
 Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
 ``dynamic=False``) of the relation pass, the features and the step's events as three functions
 took a 16-lane step of the recipe's env from 5.64 to 4.86 ms (1.16x; 4.5 s of compiling at the

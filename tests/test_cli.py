@@ -54,3 +54,18 @@ def test_evaluate_on_another_registered_env(tmp_path, capsys):
     assert set(rows) == {"learned", "idm"}
     assert main(["evaluate", "--pretrained", "--env-name", "nowhere"]) == 2
     assert "nowhere" in capsys.readouterr().err
+
+
+def test_a_pretrained_sweep_writes_its_report_under_the_working_folder(tmp_path, monkeypatch,
+                                                                      capsys):
+    """Not into the installed package, where the shipped model lives."""
+    from microtraffic.pretrained import pretrained_path
+
+    package = pretrained_path().parent
+    before = set(package.iterdir())
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "--pretrained", "--steps", "20", "--num-envs", "2", "--no-idm",
+                 "--sweep", "aggressiveness=0.5", "--no-gif"]) == 0
+    assert "report: runs/pretrained/report" in capsys.readouterr().out
+    assert (tmp_path / "runs" / "pretrained" / "report" / "metrics.json").is_file()
+    assert set(package.iterdir()) == before

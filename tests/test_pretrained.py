@@ -62,13 +62,12 @@ def test_pretrained_drivers_mostly_arrive():
 
 
 # Measured on 8 roundabouts x 400 decisions (the recipe's env: 8 layouts drawn with the seed),
-# seeds 0-4 and 11 (the mode of the policy): learned positive 1.000, no crash (0 of 406-427
-# ended at every seed), 406-427 arrived; the best constant action 0.746-0.854 positive with
-# 15-25 % crashes; IDM 0.993-1.000 positive, 0 crashes, 281-311 arrived. The smallest gap
-# between the learned and the best constant action: 0.146 (seed 3). The models shipped before
-# (without the needed braking behind the leader): 0.990-1.000 positive and 0-0.98 % crashes
-# over seeds 0-5 and 11 (lr 0.001); 1.000 and no crash, 459-493 ended (lr 0.002). The bounds
-# stay where the first of them put them.
+# seeds 0-4 and 11 (the mode of the policy): learned positive 1.000, no crash (0 of 424-463
+# ended at every seed); the best constant action 0.746-0.854 positive with 15-25 % crashes;
+# IDM 0.993-1.000 positive, 0 crashes, 281-311 arrived. The smallest gap between the learned
+# and the best constant action: 0.146 (seed 3). The models shipped before: 1.000 and no crash,
+# 406-427 ended (crash 1, with the needed braking); 0.990-1.000 positive and 0-0.98 % crashes
+# (without it, lr 0.001). The bounds stay where the first of them put them.
 POSITIVE = 0.98
 MARGIN = 0.08
 MAX_CRASH = 0.015

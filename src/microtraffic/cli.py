@@ -86,6 +86,9 @@ NETS_FLAGS: dict[str, tuple[str, Any]] = {  # flag dest -> (recipe["nets"] key, 
     "independent_params": ("share_params", True),
 }
 DEFAULT_FRAMES = 100_000
+# where `evaluate --pretrained` writes a sweep's report unless told (the folder
+# `make pretrained` trains into)
+PRETRAINED_REPORT = Path("runs") / "pretrained" / "report"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -180,7 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sample actions instead of taking the mode of the policy")
     e.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2,...",
                    help="style sweep, e.g. aggressiveness=0,0.25,0.5,0.75,1")
-    e.add_argument("--report", type=Path, default=None, help="report folder for sweeps")
+    e.add_argument("--report", type=Path, default=None,
+                   help="report folder for sweeps (default: report/ beside the checkpoint; "
+                        "with --pretrained, runs/pretrained/report under the current folder)")
     e.add_argument("--no-idm", action="store_true",
                    help="skip the baseline drivers (IDM, or the env's own) in sweeps")
     e.add_argument("--no-gif", action="store_true", help="skip the episode GIF")
@@ -429,7 +434,9 @@ def _sweep_report(args: argparse.Namespace, data: dict[str, Any], spec: dict[str
         capacity = {"learned": entry_capacity(spec, data, seed=args.seed)}
         if not args.no_idm:
             capacity[baseline] = entry_capacity(spec, None, seed=args.seed)
-    out = args.report or Path(args.checkpoint).parent / "report"
+    # the shipped model lives in the installed package, which is no place to write to
+    default = PRETRAINED_REPORT if args.pretrained else Path(args.checkpoint).parent / "report"
+    out = args.report or default
     source = f"pretrained:{Path(args.checkpoint).name}" if args.pretrained else str(args.checkpoint)
     write_report(out, results, group=group, meta={"checkpoint": source, "env": spec["name"],
                                                   "steps": args.steps, "seed": args.seed,

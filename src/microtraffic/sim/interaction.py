@@ -42,6 +42,17 @@ class Interaction:
     other_time: Tensor  # [E, N, N, K] expected time until the other reaches the zone (0 inside)
 
 
+_OTHER_SLOT: dict[tuple[int, torch.device], Tensor] = {}
+
+
+def _other_slot(n: int, device: torch.device) -> Tensor:
+    """``[n, n]`` True off the diagonal (a vehicle is no relation of itself), made once."""
+    key = (n, device)
+    if key not in _OTHER_SLOT:
+        _OTHER_SLOT[key] = ~torch.eye(n, dtype=torch.bool, device=device)
+    return _OTHER_SLOT[key]
+
+
 def interact(
     net: Network,
     route: Tensor,
@@ -76,8 +87,7 @@ def interact(
     rj = route[:, None, :]
     pair = ri * R + rj  # [E, N, N]
     mirror = rj * R + ri
-    other = alive[:, None, :] & alive[:, :, None]
-    other &= ~torch.eye(N, dtype=torch.bool, device=route.device)
+    other = alive[:, None, :] & alive[:, :, None] & _other_slot(N, route.device)
 
     # --- conflicts: stop line, point and exit (front positions) on both routes
     if conflicts is None:  # the compiled zones, with each slot's length as its size class
@@ -93,25 +103,24 @@ def interact(
     oth_t = fpack.index_select(1, c_mirror).view(3, E, N, N, K)
     ego_b = bpack.index_select(1, c_pair).view(3, E, N, N, K)
     valid = ego_b[0] & other[..., None]
-    yields, diverge = ego_b[1], ego_b[2]
-    c_in, c_pt, c_exit = ego_t[0], ego_t[1], ego_t[2]
-    o_in, o_pt, o_exit = oth_t[0], oth_t[1], oth_t[2]
+    _, yields, diverge = ego_b.unbind(0)
+    c_in, c_pt, c_exit = ego_t.unbind(0)
+    o_in, o_pt, o_exit = oth_t.unbind(0)
     si = s[:, :, None, None]
     sj = s[:, None, :, None]
     lj = length_e[:, None, :, None]
     # --- leader through the route map: front and rear of j expressed on i's route
     # (the rear matters just after a diverge, when j's front has left i's route already)
+    # both bumpers in one pass: [2, E, N, N], front first
     smap = net.smap.reshape(-1)
-    base = pair * S
-    gap = torch.full(pair.shape, torch.inf, device=route.device)
     si_ = s[:, :, None]
-    for frac in (1.0, 0.0):
-        pos = s - length_e * (1.0 - frac)
-        idx = (pos * (1.0 / net.ds)).round().long().clamp(0, S - 1)
-        on_i = torch.take(smap, base + idx[:, None, :])  # NaN where not on i's route
-        ok = other & (on_i > si_)  # NaN compares False
-        g = on_i - (length_e * frac)[:, None, :] - si_
-        gap = torch.where(ok, torch.minimum(gap, g), gap)
+    pos = torch.stack([s, s - length_e])
+    idx = (pos * (1.0 / net.ds)).round().long().clamp(0, S - 1)
+    on_i = torch.take(smap, pair * S + idx[:, :, None, :])  # NaN where not on i's route
+    ok = other & (on_i > si_)  # NaN compares False
+    g = on_i - torch.stack([length_e, torch.zeros_like(length_e)])[:, :, None, :] - si_
+    g = torch.where(ok, g, torch.inf)
+    gap = torch.minimum(g[0], g[1])
     # through a diverge's shared space, the one behind follows the one ahead as if their
     # routes were still one (the leader map loses it when the centrelines part)
     d_pt, o_d_pt = c_pt - si, o_pt - sj
@@ -120,17 +129,20 @@ def interact(
     gap = torch.minimum(gap, g_div)
     leader_gap, leader = gap.min(-1)
     leader_speed = torch.gather(v, 1, leader)
-    leader = torch.where(torch.isinf(leader_gap), torch.arange(N, device=route.device), leader)
-    leader_speed = torch.where(torch.isinf(leader_gap), v, leader_speed)
+    none_ahead = torch.isinf(leader_gap)
+    leader = torch.where(none_ahead, torch.arange(N, device=route.device), leader)
+    leader_speed = torch.where(none_ahead, v, leader_speed)
 
     # a vehicle up to STOP_MARGIN over its stop line has crept, not entered: first contact
     # with the other's swept path is at least that far beyond the line
     ego_before = si <= c_in
     ego_occ = (si > c_in + STOP_MARGIN) & (si < c_exit)
     # nobody waits for a vehicle ahead or behind in a diverge's shared space: it is followed
-    other_before = (sj <= o_in + STOP_MARGIN) & ~diverge
+    o_line = o_in + STOP_MARGIN
+    waited_for = ~diverge
+    other_before = (sj <= o_line) & waited_for
     other_not_out = sj < o_exit
-    other_occ = (sj > o_in + STOP_MARGIN) & other_not_out & ~diverge
+    other_occ = (sj > o_line) & other_not_out & waited_for
     o_d_stop = o_in - sj
     # arrival: speeding up at ``arrival_accel`` to the expected speed, then keeping it
     a = arrival_accel

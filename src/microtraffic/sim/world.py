@@ -197,6 +197,10 @@ class World:
         self.max_accel = torch.tensor([p.max_accel for p in slots], **f)
         self.max_brake = torch.tensor([p.max_brake for p in slots], **f)
         self.cruise = torch.tensor([p.cruise_speed for p in slots], **f)
+        # the crash test's bounding-circle reach of every slot pair, and "not the same slot"
+        radius = 0.5 * torch.sqrt(self.length**2 + self.width**2)
+        self._crash_reach = (radius[:, None] + radius[None, :]) ** 2  # [N, N]
+        self._other_slot = ~torch.eye(len(slots), dtype=torch.bool, device=self.device)
         self.spawn_speed = torch.minimum(self.max_speed,
                                          torch.tensor(float(config.spawn_speed), **f))
         # spawn clearance: own length + room to stop from the spawn speed + 2 m
@@ -295,8 +299,8 @@ class World:
                         size_of=self.size_of)
 
     def _route_point(self, s: Tensor) -> Tensor:
-        """Point ``[E, N, 2]`` at arc position ``s`` of every slot's route (linear between the
-        samples; the tables run on straight past a route's end)."""
+        """Points ``[..., E, N, 2]`` at arc positions ``s`` ``[..., E, N]`` of every slot's
+        route (linear between the samples; the tables run on straight past a route's end)."""
         net = self.net
         sc = s.clamp_min(0.0) * (1.0 / net.ds)
         i0 = sc.floor().long().clamp(0, net.num_samples - 2)
@@ -319,8 +323,8 @@ class World:
         ends ``L^2 / (8 r)`` out over the neighbouring lane as a body tangent at its centre.
         """
         s = self.s if s is None else s
-        front = self._route_point(s)
-        rear = self._route_point(s - self.length)
+        # both bumpers in one pass through the route tables (half the ops of two)
+        front, rear = self._route_point(torch.stack([s, s - self.length])).unbind(0)
         chord = front - rear
         heading = torch.atan2(chord[..., 1], chord[..., 0])
         return 0.5 * (front + rear), heading
@@ -391,10 +395,11 @@ class World:
         self.arrivals = self.arrivals + new.long()
         self.lost = self.lost + (new & ~fits).long()
         # the earliest heads (ties in a random order) claim the free slots
+        waits = self.waiting > 0
         head_time = self.queue.gather(2, self.queue_head[..., None])[..., 0]
-        head_time = torch.where(self.waiting > 0, head_time, torch.inf)
+        head_time = torch.where(waits, head_time, torch.inf)
         rank = (head_time + 0.5 * self._rand(E, ne)).argsort(1).argsort(1)
-        claim = (rank < eligible.sum(1, keepdim=True)) & (self.waiting > 0)
+        claim = (rank < eligible.sum(1, keepdim=True)) & waits
         admit = claim & ~self._entry_blocked()
         self.queue_head = torch.where(admit, (self.queue_head + 1) % W, self.queue_head)
         self.waiting = self.waiting - admit.long()
@@ -404,14 +409,17 @@ class World:
         """One new vehicle at each requested entry ``[E, n_entries]`` (clear entries only), in
         a random eligible slot, on a uniformly random route from that entry."""
         E, N, ne = self.E, self.N, self.n_entries
+        shuffle, draw = self._rand(E, N), self._rand(E, ne)
+        if not bool(request.any()):  # most steps of a few lanes: nothing to place
+            return torch.zeros(E, N, dtype=torch.bool, device=self.device)
         # give the r-th request of an env the r-th eligible slot in a random order
-        score = self._rand(E, N) + (~eligible).float() * 2.0
+        score = shuffle + (~eligible).float() * 2.0
         order = score.argsort(dim=1)
         n_free = eligible.sum(1, keepdim=True)
         rank = request.long().cumsum(1) - 1
         ok = request & (rank < n_free)
         slot = torch.gather(order, 1, rank.clamp(0, N - 1))  # [E, ne]
-        pick = (self._rand(E, ne) * self.entry_counts).long()
+        pick = (draw * self.entry_counts).long()
         pick = pick.clamp_max(self.entry_routes.shape[-1] - 1)
         routes = self.entry_routes.gather(2, pick[..., None])[..., 0]  # [E, ne]
         slot = torch.where(ok, slot, N)  # failed requests write into a spare column
@@ -477,10 +485,8 @@ class World:
         ``crash_pairs`` (what :mod:`microtraffic.eval.crashes` classifies)."""
         xy, heading = self.pose()
         d2 = (xy[:, :, None, :] - xy[:, None, :, :]).square().sum(-1)  # [E, N, N]
-        radius = 0.5 * torch.sqrt(self.length**2 + self.width**2)
-        reach = (radius[:, None] + radius[None, :]) ** 2
-        cand = (d2 < reach) & acted[:, :, None] & acted[:, None, :]
-        cand &= ~torch.eye(self.N, dtype=torch.bool, device=self.device)
+        cand = (d2 < self._crash_reach) & (acted[:, :, None] & acted[:, None, :]
+                                           & self._other_slot)
         crashed = torch.zeros_like(acted)
         e, i, j = cand.nonzero(as_tuple=True)
         self.crash_pairs = self._no_crash_pairs
@@ -514,18 +520,18 @@ def step_events(it: Interaction, s: Tensor, s_prev: Tensor, v: Tensor, acted: Te
     coming = crossed & it.other_coming
     t_other = torch.where(coming, it.other_time, torch.inf)
     gap = t_other.amin((-1, -2))
-    entry_gap = torch.where(crossed.any(-1).any(-1), gap, torch.full_like(s, math.nan))
-    entry_gap = torch.where(torch.isinf(entry_gap), torch.full_like(s, math.nan), entry_gap)
+    seen = crossed.any((-1, -2)) & ~torch.isinf(gap)  # crossed with a priority vehicle coming
+    entry_gap = torch.where(seen, gap, math.nan)
     danger = (gap < danger_time) & acted
     # forcing a priority vehicle to brake hard
     vj = v[:, None, :, None]
     need = vj * vj / (2 * it.other_d_stop.clamp_min(MIN_STOP_DISTANCE))
     violating = it.yields & it.ego_occ & it.other_before & (need > violation_brake)
-    violation = violating.any(-1).any(-1) & acted
+    violation = violating.any((-1, -2)) & acted
     # standing still although nothing is in the way
     near_stop = it.ego_before & (it.d_stop < STANDING_LOOKAHEAD)
     blocked = near_stop & (it.other_occ | (it.yields & it.other_coming
                                            & (it.other_time < STANDING_CLEAR_TIME)))
-    clear = ~blocked.any(-1).any(-1) & (it.leader_gap > STANDING_CLEAR_GAP)
+    clear = ~blocked.any((-1, -2)) & (it.leader_gap > STANDING_CLEAR_GAP)
     standing = acted & (v < STANDING_SPEED) & clear
     return danger, violation, standing, entry_gap
