@@ -236,6 +236,9 @@ lanes    before               after                speed-up
 per-call cut stays missed: about 600 calls a step remain, 136 of them in the relation pass,
 59 in the features, 43 in the events, and TorchRL's step around them (the ``step_mdp`` copy
 of the root, the transforms' clones) is about a fifth of a 1-lane step in cProfile.
+Two ``--loop-only --quick --no-peers --threads 1`` runs after it, the machine idle: one
+training worker's ratio to the env step 0.72, 0.73 at 1 lane; 0.71, 0.73 at 4; 0.68, 0.68 at
+16; 0.58, 0.61 at 64 (6,795 and 7,002 lane-steps/s, against 6,101-6,346 a session before).
 
 Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
 ``dynamic=False``) of the relation pass, the features and the step's events as three functions
