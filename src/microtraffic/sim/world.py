@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from microtraffic.sim.geometry import rectangles_overlap
-from microtraffic.sim.interaction import Interaction, interact
+from microtraffic.sim.interaction import Interaction, _other_slot, interact
 from microtraffic.sim.network import Network, vehicle_conflicts
 from microtraffic.sim.vehicle import VehicleParams
 
@@ -197,10 +197,9 @@ class World:
         self.max_accel = torch.tensor([p.max_accel for p in slots], **f)
         self.max_brake = torch.tensor([p.max_brake for p in slots], **f)
         self.cruise = torch.tensor([p.cruise_speed for p in slots], **f)
-        # the crash test's bounding-circle reach of every slot pair, and "not the same slot"
+        # the crash test's bounding-circle reach of every slot pair
         radius = 0.5 * torch.sqrt(self.length**2 + self.width**2)
         self._crash_reach = (radius[:, None] + radius[None, :]) ** 2  # [N, N]
-        self._other_slot = ~torch.eye(len(slots), dtype=torch.bool, device=self.device)
         self.spawn_speed = torch.minimum(self.max_speed,
                                          torch.tensor(float(config.spawn_speed), **f))
         # spawn clearance: own length + room to stop from the spawn speed + 2 m
@@ -409,6 +408,8 @@ class World:
         """One new vehicle at each requested entry ``[E, n_entries]`` (clear entries only), in
         a random eligible slot, on a uniformly random route from that entry."""
         E, N, ne = self.E, self.N, self.n_entries
+        # drawn before the early return: the random stream is the same whether or not
+        # anything is placed, so seeded runs do not depend on this shortcut
         shuffle, draw = self._rand(E, N), self._rand(E, ne)
         if not bool(request.any()):  # most steps of a few lanes: nothing to place
             return torch.zeros(E, N, dtype=torch.bool, device=self.device)
@@ -486,7 +487,7 @@ class World:
         xy, heading = self.pose()
         d2 = (xy[:, :, None, :] - xy[:, None, :, :]).square().sum(-1)  # [E, N, N]
         cand = (d2 < self._crash_reach) & (acted[:, :, None] & acted[:, None, :]
-                                           & self._other_slot)
+                                           & _other_slot(self.N, self.device))
         crashed = torch.zeros_like(acted)
         e, i, j = cand.nonzero(as_tuple=True)
         self.crash_pairs = self._no_crash_pairs
