@@ -240,6 +240,46 @@ Two ``--loop-only --quick --no-peers --threads 1`` runs after it, the machine id
 training worker's ratio to the env step 0.72, 0.73 at 1 lane; 0.71, 0.73 at 4; 0.68, 0.68 at
 16; 0.58, 0.61 at 64 (6,795 and 7,002 lane-steps/s, against 6,101-6,346 a session before).
 
+Raster memory and allocation (``--raster-memory``: each row in a fresh process, 30 steps of
+random actions at 256 and 1024 roundabouts, 120 at 64, idle machine). Before: building a
+raster env peaked at 8.9 MB per roundabout, 22 observations' worth (a ``Bounded(0, 1)`` pixels
+spec's full-size low/high, cast while its ``Composite`` was built: 4.5 GB at 512
+roundabouts), and a step's own peak was 2.7 observations (the static layers gathered into a
+temporary, then copied). After (``Binary`` spec, the gather written straight into the
+output), peak memory per env over the built env, in observations of 395 kB (target 2.5):
+
+=============================  ========  ========  ========
+num_envs                       64        256       1024
+=============================  ========  ========  ========
+peak over the built env        3.2-4.9   2.23      2.28
+peak over the import           6.4-8.3   2.94      2.48
+=============================  ========  ========  ========
+
+(the marginal peak per env from 64 to 1024 roundabouts: 2.09-2.27; at 64 the allocator's
+slack, 40-90 MB whatever the batch, is most of it). The speed, ``THP_MEM_ALLOC_ENABLE=0`` (the
+baseline: glibc maps every fresh tensor above 32 MB anew, and its pages fault in 4 kB at a
+time) against ``=1`` (PyTorch's transparent huge pages, which a raster env now sets when it is
+built), in agent-steps/s, two runs:
+
+=============================  ===============  ===============  ===============
+num_envs                       64               256              1024
+=============================  ===============  ===============  ===============
+huge pages off                 43,723 / 40,380  23,416 / 23,818  24,912 / 25,247
+huge pages on (the default)    37,295 / 40,591  59,041 / 61,028  76,912 / 76,026
+speed-up                       0.85x / 1.01x    2.52x / 2.56x    3.09x / 3.01x
+=============================  ===============  ===============  ===============
+
+(the first run's 64 row had 30 steps, the second 120; three 200-step pairs at 64 gave
+0.95-1.06x). So the cost per agent now falls as the batch grows (25 us at 64, 16 at 256, 13 at
+1024); with huge pages off it rose from 64 to 256. Features mode's env step moved within
+noise (1, 64, 1024, 4096 envs, two pairs: 0.97-1.04x), but its 64-lane training loop ran a
+few percent slower with huge pages on (``--loop-only`` rows, four runs each in turns:
+6,104-7,179 against 7,062-7,676 lane-steps/s), so only raster envs turn them on.
+The raster training-loop rows after this (``--loop-only --raster-loop --quick --no-peers
+--threads 1``, idle machine): env step 22,006 / 52,706 agent-steps/s at 16 / 64 lanes, one
+training worker 1,009 / 801 (the whole nets in the loss: 636 / 437): the worker is bound by
+the convolutions, as above, and the 30k through the loop stays a GPU figure.
+
 Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
 ``dynamic=False``) of the relation pass, the features and the step's events as three functions
 took a 16-lane step of the recipe's env from 5.64 to 4.86 ms (1.16x; 4.5 s of compiling at the
@@ -397,6 +437,71 @@ def _config(recipe: dict, lanes: int, seconds: float):
                      checkpoint_interval=None)
 
 
+def _vm_bytes(key: str) -> int:
+    """A ``/proc/self/status`` figure in bytes (Linux): ``VmRSS`` now, ``VmHWM`` its peak."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError(f"no {key} in /proc/self/status")
+
+
+def probe_raster_memory(num_envs: int, steps: int) -> dict[str, float]:
+    """Run in a fresh process: the raster env's peak resident memory over ``steps`` steps
+    (TorchRL ``step_and_maybe_reset``, random actions), per env, beside the bytes of one step's
+    observation (8 cars x 7 x 84 x 84 uint8 per roundabout), and the step's agent-steps/s."""
+    from microtraffic import envs
+
+    imported = _vm_bytes("VmRSS")
+    env = envs.make("roundabout", num_envs=num_envs, typologies={"car": CARS},
+                    obs_mode="raster", seed=0)
+    built = _vm_bytes("VmRSS")
+    td = env.reset()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, td = env.step_and_maybe_reset(env.rand_action(td))
+    rate = num_envs * CARS * steps / (time.perf_counter() - t0)
+    peak = _vm_bytes("VmHWM")
+    obs = td["car", "pixels"][0].numel() * td["car", "pixels"].element_size()
+    return {"rate": rate, "obs": obs, "over_import": (peak - imported) / num_envs,
+            "over_built": (peak - built) / num_envs, "peak": peak}
+
+
+def bench_raster_memory(sizes: tuple[int, ...], steps: int) -> None:
+    """The raster env's memory and speed per size, each in a fresh process, with PyTorch's
+    huge-page allocation off (``THP_MEM_ALLOC_ENABLE=0``, the baseline) and on (what a raster
+    env sets when it is built), side by side."""
+    import json
+    import subprocess
+    import sys
+
+    print("raster env step, fresh process per row, 8 cars per roundabout: agent-steps/s with "
+          "THP_MEM_ALLOC_ENABLE=0 | =1 (what a raster env sets) | speed-up; peak memory per "
+          "env over the built env and over the import, in observations (target 2.5)")
+    peaks: dict[int, float] = {}
+    for n in sizes:
+        got = {}
+        n_steps = max(steps, steps * 256 // n)  # at least a second of stepping per row
+        for thp in ("0", "1"):
+            out = subprocess.run(
+                [sys.executable, __file__, "--probe-raster-memory", str(n), str(n_steps)],
+                env={**os.environ, "THP_MEM_ALLOC_ENABLE": thp}, capture_output=True,
+                text=True, check=True)
+            got[thp] = json.loads(out.stdout.strip().splitlines()[-1])
+        on = got["1"]
+        peaks[n] = on["peak"]
+        print(f"  num_envs={n:5d}: {got['0']['rate']:9,.0f} | {on['rate']:9,.0f} | "
+              f"{on['rate'] / got['0']['rate']:5.2f}x; {on['over_built'] / 1e3:6.0f} kB = "
+              f"{on['over_built'] / on['obs']:.2f} obs over the built env, "
+              f"{on['over_import'] / on['obs']:.2f} over the import "
+              f"(one observation {on['obs'] / 1e3:.0f} kB)")
+    if len(sizes) > 1:
+        lo, hi = sizes[0], sizes[-1]
+        slope = (peaks[hi] - peaks[lo]) / (hi - lo)
+        print(f"  marginal peak per env from {lo} to {hi} envs: {slope / 1e3:.0f} kB = "
+              f"{slope / on['obs']:.2f} observations")
+
+
 def bench_highway(seconds: float) -> tuple[float, float] | None:
     try:
         import gymnasium as gym
@@ -452,7 +557,18 @@ def main() -> None:
                         help="only the main job's rows (env step against training worker)")
     parser.add_argument("--tune-allocator", action="store_true",
                         help="call microtraffic.sim.raster.tune_allocator() first (glibc)")
+    parser.add_argument("--raster-memory", action="store_true",
+                        help="only the raster env's peak memory per env and its speed with "
+                             "huge-page allocation off and on (fresh processes)")
+    parser.add_argument("--probe-raster-memory", nargs=2, type=int, metavar=("ENVS", "STEPS"),
+                        help=argparse.SUPPRESS)  # one row of --raster-memory, in its process
     args = parser.parse_args()
+    if args.probe_raster_memory:
+        import json
+
+        torch.set_num_threads(1)
+        print(json.dumps(probe_raster_memory(*args.probe_raster_memory)))
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.tune_allocator:
@@ -464,6 +580,9 @@ def main() -> None:
     print(f"machine: {platform.platform()}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs{load}, torch {torch.__version__} "
           f"({torch.get_num_threads()} threads)")
+    if args.raster_memory:
+        bench_raster_memory((64, 256, 1024), 10 if args.quick else 30)
+        return
     sizes = (1, 64, 1024)
     ours: dict[tuple[int, str], float] = {}
     for obs_mode, mode_sizes in () if args.loop_only else (

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -96,3 +101,55 @@ def test_top_view_render_and_gif(tmp_path):
     assert path.exists() and path.stat().st_size > 1000
     with pytest.raises(ValueError, match="unsupported video format"):
         record_episode(env, tmp_path / "ep.webm", steps=1)
+
+
+_MEMORY_PROBE = """
+import json, sys, torch
+torch.set_num_threads(1)
+def vm(key):
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+from microtraffic import envs
+E = 256
+imported = vm("VmRSS")
+env = envs.make("roundabout", num_envs=E, typologies={"car": 8}, obs_mode="raster", seed=0)
+built, build_peak = vm("VmRSS"), vm("VmHWM")
+td = env.reset()
+for _ in range(5):
+    _, td = env.step_and_maybe_reset(env.rand_action(td))
+obs = td["car", "pixels"][0].numel()
+print(json.dumps({"build": (build_peak - imported) / E / obs,
+                  "step": (vm("VmHWM") - built) / E / obs}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+def test_raster_env_peak_memory_per_env_stays_near_the_step_s_two_observations():
+    """The throughput issue's bound: a raster env's peak memory per env at most 2.5 of one
+    step's observation (TorchRL's step holds the root's and the next one's; measured 2.23 at
+    256 roundabouts). Building it once cost 22 observations per env (a ``Bounded`` spec's
+    full-size low/high, cast while the ``Composite`` was built; now 1.5, most of it the
+    layout's precomputed static layers), stepping it 2.7."""
+    out = subprocess.run([sys.executable, "-c", _MEMORY_PROBE], capture_output=True,
+                         text=True, check=True)
+    per_env = json.loads(out.stdout.strip().splitlines()[-1])
+    assert per_env["build"] < 4.0, per_env
+    assert per_env["step"] <= 2.5, per_env
+
+
+def test_raster_env_turns_on_pytorch_huge_pages_unless_the_user_chose():
+    probe = ("import os, sys; from microtraffic import envs; "
+             "envs.make('roundabout', num_envs=1, obs_mode=sys.argv[1]); "
+             "print(os.environ.get('THP_MEM_ALLOC_ENABLE'))")
+    env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+
+    def run(mode: str) -> str:
+        return subprocess.run([sys.executable, "-c", probe, mode], env=env,
+                              capture_output=True, text=True, check=True).stdout.strip()
+
+    assert run("raster") == "1"
+    assert run("features") == "None"  # features mode is left as PyTorch ships
+    env["THP_MEM_ALLOC_ENABLE"] = "0"
+    assert run("raster") == "0"

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from microtraffic import plugins
@@ -186,6 +186,10 @@ class TrafficEnv(EnvBase):
             self.slot_typology += [g] * n
         for g, n in extra.items():
             self.slot_typology += [self.background_typologies[resolve_typology(g).name].name] * n
+        if obs_mode == "raster":
+            from microtraffic.sim.raster import use_huge_pages
+
+            use_huge_pages()  # before the world and the raster allocate anything large
         self._gen = torch.Generator(device=device)
         self._gen.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item())
                               if seed is None else int(seed))
@@ -233,7 +237,9 @@ class TrafficEnv(EnvBase):
             }
             if self.raster is not None:
                 c, h, w = self.raster.shape
-                entries["pixels"] = Bounded(0, 1, (E, n, c, h, w), dtype=torch.uint8, device=dev)
+                # Binary, not Bounded: 0/1 layers, and no full-size low/high tensors (a
+                # Bounded one of this shape cost 20 observations' worth of memory to build)
+                entries["pixels"] = Binary(shape=(E, n, c, h, w), dtype=torch.uint8, device=dev)
             obs[g] = Composite(entries, shape=shp, device=dev)
             acts = self.typologies[g].actions
             if self.action_mode == "discrete":

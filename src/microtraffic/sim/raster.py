@@ -176,8 +176,10 @@ class Rasterizer:
         sc = ((w.s[:, sl] - length / 2) / self.step).round().long().clamp(0, self.Q - 1)
         active = w.active[:, sl]
         row_idx = torch.where(active, route * self.Q + sc, self.static.shape[0] - 1)  # last: 0
-        static = self.static.index_select(0, row_idx.view(-1))
-        out[:, :, :3] = static.view(E, n, 3, HW)
+        # straight into the output: a gathered copy first cost a fresh buffer (page faults) and
+        # a second pass, 8x the gather itself at 1024 roundabouts
+        torch.index_select(self.static, 0, row_idx.view(-1),
+                           out=out.view(E * n, C, HW)[:, :3])
         # obstacles: splat points covering every other footprint, all frames, in the ego frame
         obst = out[:, :, 3:]
         obst.zero_()
@@ -212,15 +214,32 @@ class Rasterizer:
         return out.view(E, n, C, H, W)
 
 
+def use_huge_pages() -> bool:
+    """Turn on PyTorch's transparent huge pages for CPU allocations of 2 MB and more
+    (c10's ``THP_MEM_ALLOC_ENABLE``) unless the variable is already set; True if it is on.
+
+    Every raster step hands out a fresh observation tensor, and beyond glibc's 32 MB mmap
+    threshold each one page-faults in 4 kB at a time: at 256 roundabouts that was most of a
+    step (docs/simulator.md, "Memory and allocation"). PyTorch reads the variable once, at the
+    process's first allocation of 2 MB or more, so this runs before the raster env allocates
+    anything; processes started afterwards (A3C's workers) inherit it. Features mode does not
+    call it: its tensors stay below 2 MB, and its training loop ran a few percent slower with
+    it on. ``THP_MEM_ALLOC_ENABLE=0`` opts out.
+    """
+    import os
+
+    return os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1") == "1"
+
+
 def tune_allocator() -> bool:
     """Opt-in, process-wide: make glibc keep freed memory for reuse instead of unmapping it.
 
-    Every raster step allocates a fresh ``[E, n, C, 84, 84]`` float tensor (TorchRL keeps the
-    old ones in rollouts); above 32 MB glibc serves each from a new ``mmap`` whose pages fault
-    in on first write, which more than doubles the cost of raster steps on CPU. This disables
-    ``mmap`` for allocations and heap trimming (``mallopt``), so freed buffers are reused; the
-    process then never returns that memory to the OS. Returns False where it does not apply
-    (not glibc).
+    Every raster step allocates a fresh ``[E, n, C, 84, 84]`` tensor (TorchRL keeps the old
+    ones in rollouts); above 32 MB glibc serves each from a new ``mmap`` whose pages fault in
+    on first write. Huge pages (:func:`use_huge_pages`, which a raster env turns on) already
+    take most of that cost away; this goes further and disables ``mmap`` for allocations and
+    heap trimming (``mallopt``), so freed buffers are reused; the process then never returns
+    that memory to the OS. Returns False where it does not apply (not glibc).
     """
     import ctypes
     import ctypes.util
