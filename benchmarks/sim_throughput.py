@@ -275,10 +275,24 @@ speed-up                       0.85x / 1.01x    2.52x / 2.56x    3.09x / 3.01x
 noise (1, 64, 1024, 4096 envs, two pairs: 0.97-1.04x), but its 64-lane training loop ran a
 few percent slower with huge pages on (``--loop-only`` rows, four runs each in turns:
 6,104-7,179 against 7,062-7,676 lane-steps/s), so only raster envs turn them on.
-The raster training-loop rows after this (``--loop-only --raster-loop --quick --no-peers
---threads 1``, idle machine): env step 22,006 / 52,706 agent-steps/s at 16 / 64 lanes, one
-training worker 1,009 / 801 (the whole nets in the loss: 636 / 437): the worker is bound by
-the convolutions, as above, and the 30k through the loop stays a GPU figure.
+The raster training-loop rows (``--raster-loop``, each lane count in a fresh process, as a
+raster training's worker runs: with the huge pages it inherits from the trainer), one
+training worker's agent-steps/s with ``THP_MEM_ALLOC_ENABLE=0`` / ``=1``, idle machine:
+
+==========================================  ===============  ===============
+lanes                                       16               64
+==========================================  ===============  ===============
+env step alone                              22,802 / 24,019  50,475 / 45,799
+one training worker                         1,020 / 1,456    824 / 1,022
+the worker with the whole nets in the loss  622 / 779        415 / 603
+==========================================  ===============  ===============
+
+So 1.43x / 1.24x on the worker (a segment's uint8-to-float conversions and the convolutions'
+activations are the large fresh tensors there); a 60-second ``microtraffic train --recipe
+roundabout --env obs_mode=raster --env num_envs=16`` collected 13,280 frames against 8,480.
+The worker is still bound by the convolutions, as above, and costs more per agent at 64 lanes
+than at 16 (a 64-lane segment's float images are 1 GB); the 30k through the loop stays a GPU
+figure (21x this worker).
 
 Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
 ``dynamic=False``) of the relation pass, the features and the step's events as three functions
@@ -467,14 +481,30 @@ def probe_raster_memory(num_envs: int, steps: int) -> dict[str, float]:
             "over_built": (peak - built) / num_envs, "peak": peak}
 
 
-def bench_raster_memory(sizes: tuple[int, ...], steps: int) -> None:
-    """The raster env's memory and speed per size, each in a fresh process, with PyTorch's
-    huge-page allocation off (``THP_MEM_ALLOC_ENABLE=0``, the baseline) and on (what a raster
-    env sets when it is built), side by side."""
+def probe_raster_loop(lanes: int, seconds: float) -> list[float]:
+    """Run in a fresh process: agent-steps/s of the raster env step alone, of one training
+    worker, and of one whose loss runs the whole networks (the trunk four times)."""
+    return [bench_recipe_env(lanes, seconds, "raster") * CARS,
+            bench_training_loop(lanes, max(seconds * 5, 5.0), "raster") * CARS,
+            bench_training_loop(lanes, max(seconds * 5, 5.0), "raster",
+                                share_common=False) * CARS]
+
+
+def _in_fresh_process(*argv: str, env: dict[str, str] | None = None) -> Any:
+    """This script run with ``argv`` in a new interpreter; its last line of output, as JSON."""
     import json
     import subprocess
     import sys
 
+    out = subprocess.run([sys.executable, __file__, *argv], env={**os.environ, **(env or {})},
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_raster_memory(sizes: tuple[int, ...], steps: int) -> None:
+    """The raster env's memory and speed per size, each in a fresh process, with PyTorch's
+    huge-page allocation off (``THP_MEM_ALLOC_ENABLE=0``, the baseline) and on (what a raster
+    env sets when it is built), side by side."""
     print("raster env step, fresh process per row, 8 cars per roundabout: agent-steps/s with "
           "THP_MEM_ALLOC_ENABLE=0 | =1 (what a raster env sets) | speed-up; peak memory per "
           "env over the built env and over the import, in observations (target 2.5)")
@@ -483,11 +513,8 @@ def bench_raster_memory(sizes: tuple[int, ...], steps: int) -> None:
         got = {}
         n_steps = max(steps, steps * 256 // n)  # at least a second of stepping per row
         for thp in ("0", "1"):
-            out = subprocess.run(
-                [sys.executable, __file__, "--probe-raster-memory", str(n), str(n_steps)],
-                env={**os.environ, "THP_MEM_ALLOC_ENABLE": thp}, capture_output=True,
-                text=True, check=True)
-            got[thp] = json.loads(out.stdout.strip().splitlines()[-1])
+            got[thp] = _in_fresh_process("--probe-raster-memory", str(n), str(n_steps),
+                                         env={"THP_MEM_ALLOC_ENABLE": thp})
         on = got["1"]
         peaks[n] = on["peak"]
         print(f"  num_envs={n:5d}: {got['0']['rate']:9,.0f} | {on['rate']:9,.0f} | "
@@ -562,12 +589,19 @@ def main() -> None:
                              "huge-page allocation off and on (fresh processes)")
     parser.add_argument("--probe-raster-memory", nargs=2, type=int, metavar=("ENVS", "STEPS"),
                         help=argparse.SUPPRESS)  # one row of --raster-memory, in its process
+    parser.add_argument("--probe-raster-loop", nargs=2, type=float,
+                        metavar=("LANES", "SECONDS"),
+                        help=argparse.SUPPRESS)  # one row of --raster-loop, in its process
     args = parser.parse_args()
-    if args.probe_raster_memory:
+    if args.probe_raster_memory or args.probe_raster_loop:
         import json
 
         torch.set_num_threads(1)
-        print(json.dumps(probe_raster_memory(*args.probe_raster_memory)))
+        if args.probe_raster_memory:
+            print(json.dumps(probe_raster_memory(*args.probe_raster_memory)))
+        else:
+            print(json.dumps(probe_raster_loop(int(args.probe_raster_loop[0]),
+                                               args.probe_raster_loop[1])))
         return
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -611,10 +645,11 @@ def main() -> None:
               f"({CARS} cars per lane): env step alone | one training worker | ratio | the "
               "worker with the whole networks in the loss (the trunk four times) | speed-up")
         for lanes in (16, 64):
-            env_rate = bench_recipe_env(lanes, seconds, "raster") * CARS
-            loop_rate = bench_training_loop(lanes, max(seconds * 5, 5.0), "raster") * CARS
-            whole = bench_training_loop(lanes, max(seconds * 5, 5.0), "raster",
-                                        share_common=False) * CARS
+            # a fresh process, as a raster training's worker is, started with the huge pages
+            # it inherits from the trainer (unless the user set THP_MEM_ALLOC_ENABLE)
+            env_rate, loop_rate, whole = _in_fresh_process(
+                "--probe-raster-loop", str(lanes), str(seconds),
+                env={"THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE", "1")})
             print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
                   f"{loop_rate / env_rate:5.2f} | {whole:9,.0f} | {loop_rate / whole:5.2f}x")
     if args.no_peers or args.loop_only:  # the peers compare against the rows it skips

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from microtraffic import recipes
+from microtraffic import envs, recipes
 from microtraffic.a3c import load_checkpoint
 from microtraffic.cli import main
 
@@ -73,6 +73,24 @@ def test_bad_recipe_use_is_a_one_line_error(capsys):
     assert "sets the transforms" in capsys.readouterr().err
     assert main(["train"]) == 2
     assert "needs an env name or --recipe" in capsys.readouterr().err
+
+
+def test_an_override_to_raster_mode_drops_the_recipes_features_only_options():
+    """docs/pretrained.md's raster run (``--env obs_mode=raster`` on the features recipe, whose
+    ``leader_braking`` is a feature the raster has none of) builds and trains."""
+    kw = recipes.load_recipe("roundabout")["env"]["kwargs"]
+    assert kw["leader_braking"] is True
+    raster = recipes.override_kwargs("roundabout", kw, {"obs_mode": "raster", "num_envs": 1})
+    assert "leader_braking" not in raster and raster["draw"] == kw["draw"]
+    env = envs.make("roundabout", **{**raster, "layouts": 1})
+    assert ("car", "pixels") in env.observation_spec.keys(True)
+    features = recipes.override_kwargs("roundabout", kw, {"obs_mode": "features"})
+    assert features["leader_braking"] is True
+    # set together with the mode, the option is the user's: the env names the clash
+    both = recipes.override_kwargs("roundabout", kw, {"obs_mode": "raster",
+                                                      "leader_braking": True, "num_envs": 1})
+    with pytest.raises(ValueError, match="leader_braking=True is a feature"):
+        envs.make("roundabout", **{**both, "layouts": 1})
 
 
 def test_an_override_that_names_one_layout_replaces_the_recipes_draw():

@@ -162,13 +162,22 @@ def override_kwargs(env_name: str, kwargs: Mapping[str, Any],
     """``kwargs`` of env ``env_name`` with ``overrides``. An override that names one layout
     (the factory's ``layout_kwargs``, e.g. the roundabout's ``arms``) replaces a layout draw
     of ``kwargs`` (``draw``, ``layouts``, ``layout_seed``), unless it sets ``draw`` itself:
-    asking for four arms means that roundabout, not four-armed draws."""
-    merged = {**kwargs, **overrides}
-    if "draw" in overrides or not kwargs.get("draw"):
-        return merged
+    asking for four arms means that roundabout, not four-armed draws. Likewise an override
+    of ``obs_mode`` to another mode than ``"features"`` drops the options that only features
+    have (the factory's ``feature_kwargs``, e.g. ``leader_braking``) unless it sets them."""
     from microtraffic import plugins
 
-    layout_keys = set(getattr(plugins.load(plugins.ENVS, env_name), "layout_kwargs", ()))
+    merged = {**kwargs, **overrides}
+    factory = None
+    if overrides.get("obs_mode", "features") != "features":
+        factory = plugins.load(plugins.ENVS, env_name)
+        for key in getattr(factory, "feature_kwargs", ()):
+            if key not in overrides:
+                merged.pop(key, None)
+    if "draw" in overrides or not kwargs.get("draw"):
+        return merged
+    factory = factory or plugins.load(plugins.ENVS, env_name)
+    layout_keys = set(getattr(factory, "layout_kwargs", ()))
     if layout_keys & set(overrides):
         for key in ("draw", "layouts", "layout_seed"):
             if key not in overrides:

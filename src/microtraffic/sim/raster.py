@@ -220,11 +220,13 @@ def use_huge_pages() -> bool:
 
     Every raster step hands out a fresh observation tensor, and beyond glibc's 32 MB mmap
     threshold each one page-faults in 4 kB at a time: at 256 roundabouts that was most of a
-    step (docs/simulator.md, "Memory and allocation"). PyTorch reads the variable once, at the
-    process's first allocation of 2 MB or more, so this runs before the raster env allocates
-    anything; processes started afterwards (A3C's workers) inherit it. Features mode does not
-    call it: its tensors stay below 2 MB, and its training loop ran a few percent slower with
-    it on. ``THP_MEM_ALLOC_ENABLE=0`` opts out.
+    step (docs/simulator.md, "Memory and allocation"). ``microtraffic.envs.make`` and the
+    traffic env factories call it in raster mode, before they build anything. PyTorch reads
+    the variable once, at the process's first CPU allocation, so it takes for sure in processes
+    started afterwards, which inherit it (A3C's workers: the trainer builds an env before it
+    starts them), and in the calling process only if that allocated no tensor yet. Features
+    mode does not call it: its tensors stay below 2 MB, and its training loop ran a few
+    percent slower with it on. ``THP_MEM_ALLOC_ENABLE=0`` opts out.
     """
     import os
 
