@@ -275,6 +275,9 @@ speed-up                       0.85x / 1.01x    2.52x / 2.56x    3.09x / 3.01x
 noise (1, 64, 1024, 4096 envs, two pairs: 0.97-1.04x), but its 64-lane training loop ran a
 few percent slower with huge pages on (``--loop-only`` rows, four runs each in turns:
 6,104-7,179 against 7,062-7,676 lane-steps/s), so only raster envs turn them on.
+The table's raster rows now run in fresh processes too, started with the huge pages (one
+``--quick --no-peers --threads 1`` run, idle machine): 2,521 / 47,078 / 56,702 agent-steps/s at
+1 / 64 / 256 roundabouts, the cost per agent falling as the batch grows.
 The raster training-loop rows (``--raster-loop``, each lane count in a fresh process, as a
 raster training's worker runs: with the huge pages it inherits from the trainer), one
 training worker's agent-steps/s with ``THP_MEM_ALLOC_ENABLE=0`` / ``=1``, idle machine:
@@ -592,16 +595,27 @@ def main() -> None:
     parser.add_argument("--probe-raster-loop", nargs=2, type=float,
                         metavar=("LANES", "SECONDS"),
                         help=argparse.SUPPRESS)  # one row of --raster-loop, in its process
+    parser.add_argument("--probe-raster-rate", nargs=2, type=float,
+                        metavar=("ENVS", "SECONDS"),
+                        help=argparse.SUPPRESS)  # one raster row of the table, in its process
+    parser.add_argument("--probe-threads", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.probe_raster_memory or args.probe_raster_loop:
+    if args.probe_raster_memory or args.probe_raster_loop or args.probe_raster_rate:
         import json
 
-        torch.set_num_threads(1)
+        torch.set_num_threads(args.probe_threads)
+        if args.tune_allocator:
+            from microtraffic.sim.raster import tune_allocator
+
+            tune_allocator()
         if args.probe_raster_memory:
-            print(json.dumps(probe_raster_memory(*args.probe_raster_memory)))
+            out: Any = probe_raster_memory(*args.probe_raster_memory)
+        elif args.probe_raster_loop:
+            out = probe_raster_loop(int(args.probe_raster_loop[0]), args.probe_raster_loop[1])
         else:
-            print(json.dumps(probe_raster_loop(int(args.probe_raster_loop[0]),
-                                               args.probe_raster_loop[1])))
+            out = bench_microtraffic(int(args.probe_raster_rate[0]), "raster",
+                                     args.probe_raster_rate[1])
+        print(json.dumps(out))
         return
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -624,7 +638,15 @@ def main() -> None:
         for n in mode_sizes:
             if obs_mode == "raster" and n == 1024 and args.quick:
                 continue
-            rate = bench_microtraffic(n, obs_mode, seconds if n < 256 else max(seconds, 2.0))
+            budget = seconds if n < 256 else max(seconds, 2.0)
+            if obs_mode == "raster":  # a fresh process, with the huge pages a worker inherits
+                rate = _in_fresh_process(
+                    "--probe-raster-rate", str(n), str(budget),
+                    "--probe-threads", str(torch.get_num_threads()),
+                    *(["--tune-allocator"] if args.tune_allocator else []),
+                    env={"THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE", "1")})
+            else:
+                rate = bench_microtraffic(n, obs_mode, budget)
             ours[(n, obs_mode)] = rate
             print(f"microtraffic roundabout {obs_mode:8s} num_envs={n:5d}: "
                   f"{rate:12,.0f} agent-steps/s ({n * CARS / rate * 1e3:7.2f} ms per step)")

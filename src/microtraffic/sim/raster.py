@@ -222,9 +222,10 @@ def use_huge_pages() -> bool:
     threshold each one page-faults in 4 kB at a time: at 256 roundabouts that was most of a
     step (docs/simulator.md, "Memory and allocation"). ``microtraffic.envs.make`` and the
     traffic env factories call it in raster mode, before they build anything. PyTorch reads
-    the variable once, at the process's first CPU allocation, so it takes for sure in processes
-    started afterwards, which inherit it (A3C's workers: the trainer builds an env before it
-    starts them), and in the calling process only if that allocated no tensor yet. Features
+    the variable once, at the process's first CPU allocation (importing torchrl makes one), so
+    it takes in the processes started afterwards, which inherit it: A3C's workers, since the
+    trainer builds an env before it starts them. The calling process keeps what it had: start
+    it with ``THP_MEM_ALLOC_ENABLE=1`` for raster rollouts of your own. Features
     mode does not call it: its tensors stay below 2 MB, and its training loop ran a few
     percent slower with it on. ``THP_MEM_ALLOC_ENABLE=0`` opts out.
     """
