@@ -18,10 +18,6 @@ def make(name: str, **kwargs: Any) -> EnvBase:
 
     >>> env = make("gym", id="CartPole-v1", num_envs=4)  # doctest: +SKIP
     """
-    if kwargs.get("obs_mode") == "raster":  # any plugin's raster env: before it allocates
-        from microtraffic.sim.raster import use_huge_pages
-
-        use_huge_pages()
     return plugins.build(plugins.ENVS, name, kwargs, returns=EnvBase)
 
 

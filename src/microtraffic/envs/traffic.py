@@ -186,7 +186,6 @@ class TrafficEnv(EnvBase):
             self.slot_typology += [g] * n
         for g, n in extra.items():
             self.slot_typology += [self.background_typologies[resolve_typology(g).name].name] * n
-        _prepare_allocator(obs_mode)  # before the world and the raster allocate anything large
         self._gen = torch.Generator(device=device)
         self._gen.manual_seed(int(torch.empty((), dtype=torch.int64).random_().item())
                               if seed is None else int(seed))
@@ -499,15 +498,6 @@ def _compiled(layout: Any) -> Network:
     return one(layout)
 
 
-def _prepare_allocator(obs_mode: str) -> None:
-    """Raster mode: PyTorch's huge pages on (:func:`microtraffic.sim.raster.use_huge_pages`),
-    before the layout or the world allocates 2 MB or more, after which PyTorch would not look."""
-    if obs_mode == "raster":
-        from microtraffic.sim.raster import use_huge_pages
-
-        use_huge_pages()
-
-
 def _layout_kwargs(kw: dict[str, Any], names: Sequence[str]) -> dict[str, Any]:
     return {k: kw.pop(k) for k in list(kw) if k in names}
 
@@ -532,7 +522,6 @@ def make_roundabout(
     them over the lanes, so one batch trains on many layouts. ``arms``, ``radius``,
     ``arm_length``, ``angles`` then clash with it: give a layout or a draw, not both.
     """
-    _prepare_allocator(obs_mode)
     lay = _layout_kwargs(kwargs, ("lane_width", "angles"))
     lane_width = float(lay.get("lane_width", 3.5))
     if draw is not None and draw is not False:
@@ -569,7 +558,6 @@ def make_intersection(
     **kwargs: Any,
 ) -> TrafficEnv:
     """Unsignalised four-arm intersection: major road east-west, give way from north/south."""
-    _prepare_allocator(obs_mode)
     lay = _layout_kwargs(kwargs, ("lane_width",))
     net = _cached_intersection(arms, float(arm_length), float(lay.get("lane_width", 3.5)))
     return TrafficEnv(net, num_envs=num_envs, typologies=typologies, obs_mode=obs_mode, **kwargs)

@@ -49,6 +49,7 @@ class Rasterizer:
             raise ValueError(f"raster extent must be > 0 (metres), got {extent!r}")
         if frames < 1:
             raise ValueError(f"raster frames must be >= 1, got {frames!r}")
+        use_huge_pages()  # for the processes started after this one (A3C's workers)
         self.world = world
         self.size, self.extent, self.frames, self.step = int(size), float(extent), int(frames), step
         self.res = self.extent / self.size
@@ -220,14 +221,14 @@ def use_huge_pages() -> bool:
 
     Every raster step hands out a fresh observation tensor, and beyond glibc's 32 MB mmap
     threshold each one page-faults in 4 kB at a time: at 256 roundabouts that was most of a
-    step (docs/simulator.md, "Memory and allocation"). ``microtraffic.envs.make`` and the
-    traffic env factories call it in raster mode, before they build anything. PyTorch reads
-    the variable once, at the process's first CPU allocation (importing torchrl makes one), so
-    it takes in the processes started afterwards, which inherit it: A3C's workers, since the
-    trainer builds an env before it starts them. The calling process keeps what it had: start
-    it with ``THP_MEM_ALLOC_ENABLE=1`` for raster rollouts of your own. Features
-    mode does not call it: its tensors stay below 2 MB, and its training loop ran a few
-    percent slower with it on. ``THP_MEM_ALLOC_ENABLE=0`` opts out.
+    step (docs/simulator.md, "Memory and allocation"). :class:`Rasterizer` calls it, so every
+    raster env does. PyTorch reads the variable once, at the process's first CPU allocation
+    (importing torchrl makes one), so it takes in the processes started afterwards, which
+    inherit it: A3C's workers, since the trainer builds an env before it starts them. The
+    calling process keeps what it had: start it with ``THP_MEM_ALLOC_ENABLE=1`` for raster
+    rollouts of your own. Features mode does not call it: its tensors stay below 2 MB, and
+    its training loop ran a few percent slower with it on. ``THP_MEM_ALLOC_ENABLE=0`` opts
+    out.
     """
     import os
 
