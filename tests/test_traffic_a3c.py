@@ -51,18 +51,22 @@ def _speed_response(actor) -> tuple[float, float, int]:
     return slow.mean_speed, fast.mean_speed, min(slow.ended, fast.ended)
 
 
-# The main job's recipe for 500k frames (about 75 s on 2 idle cores), with a crash priced at 1
-# (the style's default), where these bounds were measured. At this budget a run learns to
-# follow its target speed, which no constant driver can do, while driving about as safely as
-# the safest constant driver (here "keep speed": 0.863 positive-ending, 13.7 % crashes). It
-# does not yet yield better than that: it takes minutes (the shipped model's test). Seeds 0-9
-# (MICROTRAFFIC_TEST_SEED): speed gain 0.64-0.99 m/s (chance -0.50-0.48), positive-ending
-# 0.818-0.898, crashes 10.2-18.2 %, mean return 0.18-0.49; with the safety bounds at 0.04,
-# seed 4 missed both by 0.005, so they are 0.06 (10 of 10 pass). The recipe's crash price of 5
-# learns caution before speed: seed 1 then gained 0.34 m/s at 0.980 positive-ending and 2.0 %
-# crashes (seed 0 passed), so the bounds stay on the weights they were measured with.
-FRAMES = 500_000
-SAFETY_MARGIN = 0.06
+# The main job's recipe (64 lanes, learning rate 0.002) on one worker for 300k frames, with a
+# crash priced at 1 (the style's default), where these bounds were measured. One worker with a
+# frame budget repeats a run bit for bit, so the outcome of a seed is fixed; two asynchronous
+# workers interleave their updates differently on every run, and with them this test once
+# failed in three runs of one seed. At this budget a run learns to follow its target speed,
+# which no constant driver can do, while driving about as safely as the safest constant
+# driver (here "keep speed": 0.844 positive-ending, 15.6 % crashes). It does not yet yield
+# better than that: it takes minutes (the shipped model's test). Seeds 0-9
+# (MICROTRAFFIC_TEST_SEED), training about 62 s each on an idle core: speed gain 0.59-1.37
+# m/s (chance -1.61-0.26), positive-ending 0.832-0.903 (-0.013..+0.059 against the safest
+# constant driver), crashes 9.7-16.8 %, so a safety margin of 0.03 passes all ten with room.
+# At 200k frames seed 3 gained 0.26 m/s only; at 16 lanes and 100-150k frames seeds 1, 2 and
+# 6 missed a bound. The recipe's crash price of 5 learns caution before speed, so the bounds
+# stay on the weights they were measured with.
+FRAMES = 300_000
+SAFETY_MARGIN = 0.03
 WEIGHTS = {"crash": 1.0}
 
 
@@ -70,9 +74,9 @@ WEIGHTS = {"crash": 1.0}
 def test_a_short_roundabout_run_learns_what_no_constant_driver_can(test_seed):
     constants = {a: _drive(constant_driver(a)) for a in range(3)}
     safest = max(constants.values(), key=lambda m: m.positive_ratio)
-    config = A3CConfig(num_workers=2, n_steps=10, lr=1e-3, gamma=0.98, total_frames=FRAMES,
+    config = A3CConfig(num_workers=1, n_steps=10, lr=2e-3, gamma=0.98, total_frames=FRAMES,
                        seed=test_seed, checkpoint_interval=None)
-    env_factory = functools.partial(styled_roundabout, 16, weights=WEIGHTS)
+    env_factory = functools.partial(styled_roundabout, 64, weights=WEIGHTS)
     trainer = A3C(env_factory, traffic_actor_critic, config, progress=False, logger=None)
     actor = trainer.actors["car"]
     before = _speed_response(actor)  # the untrained policy: chance

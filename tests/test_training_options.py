@@ -229,3 +229,32 @@ def test_a_policy_is_evaluated_on_another_layout_by_overriding_env_options(capsy
     assert capsys.readouterr().out.startswith("car: ended")
     assert main(["evaluate", "--pretrained", "--env", "armz=4", "--steps", "10"]) == 2
     assert "unknown keyword argument 'armz'" in capsys.readouterr().err
+
+
+# -- GAE(lambda) instead of n-step returns --------------------------------------------------
+def test_gae_lambda_one_is_algorithm_4_and_a_smaller_lambda_changes_the_advantages(tmp_path):
+    """On a collected traffic segment (a group, its vehicle mask, ends mid-segment), the worker's
+    loss with ``gae_lambda=1`` equals Algorithm 4's n-step one; 0.9 is another estimate."""
+    from torchrl.collectors import Collector
+
+    from microtraffic.a3c.worker import make_loss
+
+    torch.manual_seed(0)
+    env = styled_roundabout(4, seed=0)
+    actor, critic = traffic_actor_critic(env)["car"]
+    collector = Collector(env, actor, frames_per_batch=4 * 30, total_frames=-1)
+    segment = next(iter(collector))
+    collector.shutdown()
+    assert segment["next", "car", "done"].any()  # vehicles end inside the segment
+    losses = {}
+    for lam in (None, 1.0, 0.9):
+        loss = make_loss(A3CConfig(total_frames=1, gamma=0.98, gae_lambda=lam), actor, critic,
+                         "car")
+        losses[lam] = {k: v.detach() for k, v in loss(segment.clone()).items()}
+    for key in ("loss_objective", "loss_critic", "loss_entropy"):
+        torch.testing.assert_close(losses[1.0][key], losses[None][key])
+    assert not torch.allclose(losses[0.9]["loss_critic"], losses[None]["loss_critic"])
+    # the CLI flag reaches the run's config
+    assert main(["train", "gym", "id=CartPole-v1", "num_envs=4", "--workers", "1", "--frames",
+                 "200", "--gae-lambda", "0.95", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["gae_lambda"] == 0.95

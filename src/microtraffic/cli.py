@@ -64,6 +64,7 @@ HYPER: dict[str, tuple[str, Any]] = {
     "workers": ("num_workers", 2),
     "n_steps": ("n_steps", 5),
     "gamma": ("gamma", 0.99),
+    "gae_lambda": ("gae_lambda", None),
     "lr": ("lr", 1e-3),
     "lr_schedule": ("lr_schedule", "constant"),
     "optimizer": ("optimizer", "adam"),
@@ -110,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--workers", type=int, help="worker processes, one per core [2]")
     h.add_argument("--n-steps", type=int, help="steps per segment before a push [5]")
     h.add_argument("--gamma", type=float, help="discount per decision [0.99]")
+    h.add_argument("--gae-lambda", type=float, metavar="LAMBDA",
+                   help="GAE(lambda) advantages instead of n-step returns [off]")
     h.add_argument("--lr", type=float, help="learning rate of the shared optimiser [1e-3]")
     h.add_argument("--lr-schedule", choices=["constant", "linear"],
                    help="linear: anneal the learning rate to 0 over the budget [constant]")

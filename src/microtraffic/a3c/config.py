@@ -27,6 +27,9 @@ class A3CConfig:
     The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
     ``lr_schedule="linear"`` anneals the learning rate from ``lr`` to 0 over the budget, as the
     A3C paper does (:meth:`lr_at`); ``"constant"`` keeps ``lr``.
+    ``gae_lambda`` replaces Algorithm 4's n-step returns by GAE(lambda) advantages within each
+    segment (TorchRL's ``GAE`` estimator, still bootstrapped from ``V`` at the segment's end;
+    lambda 1 gives Algorithm 4's advantages again); ``None`` (the default) is Algorithm 4.
     ``target_return`` stops the run early once the mean return of the last ``return_window``
     training episodes reaches it ("solved").
 
@@ -45,6 +48,7 @@ class A3CConfig:
     num_workers: int = 2
     n_steps: int = 5
     gamma: float = 0.99
+    gae_lambda: float | None = None
     lr: float = 1e-3
     lr_schedule: Literal["constant", "linear"] = "constant"
     optimizer: str = "adam"
@@ -78,6 +82,10 @@ class A3CConfig:
         need(isinstance(self.n_steps, int) and self.n_steps > 0,
              f"n_steps={self.n_steps!r}; expected a positive integer")
         need(0.0 <= self.gamma <= 1.0, f"gamma={self.gamma!r}; expected a value in [0, 1]")
+        need(self.gae_lambda is None or (not isinstance(self.gae_lambda, bool)
+                                         and 0.0 <= self.gae_lambda <= 1.0),
+             f"gae_lambda={self.gae_lambda!r}; expected a value in [0, 1] or None (n-step "
+             "returns)")
         need(self.lr > 0, f"lr={self.lr!r}; expected a positive learning rate")
         need(self.lr_schedule in LR_SCHEDULES,
              f"lr_schedule={self.lr_schedule!r}; expected one of {list(LR_SCHEDULES)}")

@@ -45,8 +45,12 @@ def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModu
                    critic_coeff=config.critic_coeff, loss_critic_type=config.loss_critic_type,
                    reduction=config.reduction, group=group or None)
     # n-step returns: with TD(1) the loss evaluates the critic on the segment's states and on
-    # the next states it bootstraps from alone (A3CLoss._td1_returns)
-    loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma)
+    # the next states it bootstraps from alone (A3CLoss._td1_returns); GAE on every next state
+    if config.gae_lambda is None:
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=config.gamma)
+    else:
+        loss.make_value_estimator(ValueEstimators.GAE, gamma=config.gamma,
+                                  lmbda=config.gae_lambda)
     return loss
 
 
