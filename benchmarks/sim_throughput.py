@@ -305,6 +305,15 @@ compiled whole split into 8 graphs (the crash test's data-dependent ``nonzero``,
 draws) and was slower than eager: 7.89 against 4.32 ms at 1 lane. Neither comes near the 3x
 per-call cut, which needs fewer ops per step rather than faster ones.
 
+A cheaper tanh for the nets, tried and not kept. On this machine's CPU (AMD EPYC, AVX2)
+``torch.tanh`` of a ``[5120, 64]`` float tensor, a 64-lane segment's hidden layer in the loss,
+took 1.15 ms where ``torch.sigmoid`` took 0.32 ms (``torch.utils.benchmark``, 1 thread), and
+the profiler put 30 % of the loss's forward and backward in ``aten::tanh``. The nets' four
+``nn.Tanh`` replaced by ``2 sigmoid(2x) - 1`` (an autograd function whose backward is
+``tanh_backward`` of its output; logits within 1.3e-7) changed one 64-lane segment's loss
+forward and backward from 24.8 to 24.4 ms (medians of six alternating rounds of ten, one
+process, idle machine) and the policy's step from 1.37 to 1.41 ms: nothing measurable in place.
+
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
 5-12k with 2 threads (OpenMP threads oversubscribed): use 1 thread on shared cores.
