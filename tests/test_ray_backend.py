@@ -40,10 +40,18 @@ def _steps(trainer: A3C) -> set[int]:
     return {int(opt.state[p]["step"]) for p in trainer.global_nets[""].parameters()}
 
 
-def test_ray_workers_update_the_parameter_server_asynchronously(tmp_path):
-    trainer = A3C(cartpole, mlp_actor_critic, _config(), output_dir=tmp_path, progress=False)
+@pytest.fixture(scope="module")
+def ray_run(tmp_path_factory):
+    """One short Ray run, shared by the tests that read it: its trainer, the global weights
+    before it, its result and its output folder."""
+    out = tmp_path_factory.mktemp("ray")
+    trainer = A3C(cartpole, mlp_actor_critic, _config(), output_dir=out, progress=False)
     before = [p.detach().clone() for p in trainer.global_nets[""].parameters()]
-    result = trainer.train()
+    return trainer, before, trainer.train(), out
+
+
+def test_ray_workers_update_the_parameter_server_asynchronously(ray_run):
+    trainer, before, result, _ = ray_run
     assert result.frames >= 3_000
     assert all(n > 0 for n in result.worker_updates.values()), result.worker_updates
     assert sum(result.worker_updates.values()) == result.updates
@@ -54,13 +62,11 @@ def test_ray_workers_update_the_parameter_server_asynchronously(tmp_path):
     assert not ray.is_initialized()  # the backend shut down the instance it started
 
 
-def test_one_checkpoint_format_across_backends(tmp_path):
-    ray_run = A3C(cartpole, mlp_actor_critic, _config(), output_dir=tmp_path / "ray",
-                  progress=False)
-    r1 = ray_run.train()
+def test_one_checkpoint_format_across_backends(ray_run, tmp_path):
+    _, _, r1, ray_out = ray_run
     local = A3C(cartpole, mlp_actor_critic, _config(backend="local", total_frames=6_000),
                 output_dir=tmp_path / "local", progress=False)
-    local.load(tmp_path / "ray" / "checkpoint.pt")  # a Ray checkpoint resumes locally ...
+    local.load(ray_out / "checkpoint.pt")  # a Ray checkpoint resumes locally ...
     assert _steps(local) == {r1.updates}
     r2 = local.train()
     assert r2.updates > r1.updates and _steps(local) == {r2.updates}
