@@ -297,6 +297,19 @@ The worker is still bound by the convolutions, as above, and costs more per agen
 than at 16 (a 64-lane segment's float images are 1 GB); the 30k through the loop stays a GPU
 figure (21x this worker).
 
+Building the main job's env, what every A3C worker pays before its first step (the
+``--loop-only`` build row: 64 lanes, its 16 drawn layouts compiled and the world's conflict
+tables, in a fresh process, imports left out). The position map's distances taken once per
+route against every route's samples (one ``cdist`` per route instead of one per pair), each
+lane's fine centreline resampled once instead of once per lane pair, and the footprint contacts
+of a route pair made once for both orders (the test is symmetric: one is the other's
+transpose): 7.78, 8.37, 8.17, 7.95, 8.06 -> 6.32, 6.28, 6.21, 6.29, 6.98 s, fresh processes of
+both checkouts in turns, idle machine. Every table (the compiled networks' and the conflict
+tables for cars and for cars with trucks) is the same bit for bit on 52 layouts: 48 drawn from
+the recipe's distribution with three seeds, the built-in roundabout, a 6-arm, a short-armed
+one and the intersection. What is left is the distance matrices' arithmetic (``torch.cdist``
+on float64 samples about every metre), not calls.
+
 Compiled kernels, tried and not kept: ``torch.compile`` (inductor on the CPU,
 ``dynamic=False``) of the relation pass, the features and the step's events as three functions
 took a 16-lane step of the recipe's env from 5.64 to 4.86 ms (1.16x; 4.5 s of compiling at the
@@ -408,6 +421,16 @@ def bench_recipe_env(lanes: int, seconds: float, obs_mode: str = "features") -> 
         return lanes
 
     return _rate(step, seconds)
+
+
+def probe_build(lanes: int) -> float:
+    """Seconds to build the main job's env in this (fresh) process: what every A3C worker
+    pays before its first step (its 16 drawn layouts compiled, the world's conflict tables)."""
+    from microtraffic import envs, recipes  # noqa: F401  (imports are not the build)
+
+    start = time.perf_counter()
+    _recipe_env(lanes)
+    return time.perf_counter() - start
 
 
 def bench_training_loop(lanes: int, seconds: float, obs_mode: str = "features",
@@ -607,9 +630,12 @@ def main() -> None:
     parser.add_argument("--probe-raster-rate", nargs=2, type=float,
                         metavar=("ENVS", "SECONDS"),
                         help=argparse.SUPPRESS)  # one raster row of the table, in its process
+    parser.add_argument("--probe-build", type=int, metavar="LANES",
+                        help=argparse.SUPPRESS)  # the build row of --loop-only, in its process
     parser.add_argument("--probe-threads", type=int, default=1, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.probe_raster_memory or args.probe_raster_loop or args.probe_raster_rate:
+    if (args.probe_raster_memory or args.probe_raster_loop or args.probe_raster_rate
+            or args.probe_build):
         import json
 
         torch.set_num_threads(args.probe_threads)
@@ -619,6 +645,8 @@ def main() -> None:
             tune_allocator()
         if args.probe_raster_memory:
             out: Any = probe_raster_memory(*args.probe_raster_memory)
+        elif args.probe_build:
+            out = probe_build(args.probe_build)
         elif args.probe_raster_loop:
             out = probe_raster_loop(int(args.probe_raster_loop[0]), args.probe_raster_loop[1])
         else:
@@ -666,6 +694,10 @@ def main() -> None:
               f"({1024 * CARS / bare * 1e3:.2f} ms per step)")
     print("main job's recipe (styled roundabout, 8 cars), lane-steps/s: env step alone | one "
           "training worker | ratio")
+    builds = [_in_fresh_process("--probe-build", "64") for _ in range(3)]
+    print("  building it at 64 lanes in a fresh process (16 drawn layouts compiled, the "
+          "world's conflict tables; every worker pays it before its first step): "
+          + " / ".join(f"{b:.2f}" for b in builds) + " s")
     for lanes in (1, 4, 16, 64):
         env_rate = bench_recipe_env(lanes, seconds)
         loop_rate = bench_training_loop(lanes, max(seconds * 3, 3.0))

@@ -428,6 +428,17 @@ def vehicle_conflicts(net: Network, sizes: Sequence[tuple[float, float]]) -> Con
     lane_yield = net.lane_yield
     prints = [_footprints(net, float(length)) for length, _ in sizes]
     lanes = [set(r) for r in net.route_lanes]
+    made: dict[tuple[int, int, int, int], Tensor] = {}
+
+    def contact_of(p: int, q: int, a: int, b: int) -> Tensor:
+        """:func:`_contacts` of sizes p, q on routes a, b, each pair made once (the test is
+        symmetric: b's against a's is the transpose)."""
+        if (p, q, a, b) not in made:
+            if (q, p, b, a) in made:
+                return made[(q, p, b, a)].T
+            made[(p, q, a, b)] = _contacts(prints[p][a], sizes[p], prints[q][b], sizes[q])
+        return made[(p, q, a, b)]
+
     # per (ego size, other size, ego route, other route): (point, in, exit, kind, yields)
     items: dict[tuple[int, int, int, int], list[tuple[float, float, float, int, bool]]] = {}
     for p, q in itertools.product(range(C), range(C)):
@@ -443,7 +454,7 @@ def vehicle_conflicts(net: Network, sizes: Sequence[tuple[float, float]]) -> Con
                           DIVERGE: (sb + ds, sb + CONFLICT_WINDOW)}.get(
                               kd, (sb - CONFLICT_WINDOW, sb + CONFLICT_WINDOW))
                 if contact is None:
-                    contact = _contacts(fa, sizes[p], fb, sizes[q])
+                    contact = contact_of(p, q, a, b)
                 window = (fb[0] >= lo - 1e-9) & (fb[0] <= hi + 1e-9)
                 touch = contact[:, window].any(1)
                 s_in, s_out = float(c_in[a, b, k]), float(c_out[a, b, k])
@@ -467,7 +478,7 @@ def vehicle_conflicts(net: Network, sizes: Sequence[tuple[float, float]]) -> Con
             if lanes[a] & lanes[b]:
                 continue
             fa, fb = prints[p][a], prints[q][b]
-            contact = _contacts(fa, sizes[p], fb, sizes[q])
+            contact = contact_of(p, q, a, b)
             for ra in _runs(contact.any(1)):
                 for rb in _runs(contact[ra[0]: ra[1] + 1].any(0)):
                     block = contact[ra[0]: ra[1] + 1, rb[0]: rb[1] + 1]
@@ -648,24 +659,24 @@ def _route_tables(net: RoadNetwork, routes: list[list[str]], ds: float) -> _Rout
 
 def _position_map(t: _RouteTables, ds: float, tol: float) -> Tensor:
     """Step 3: for every pair of routes, the arc position on route ``a`` of each sample of
-    route ``b`` (the nearest sample within ``tol`` m, headings within 40 degrees; NaN if none)."""
+    route ``b`` (the nearest sample within ``tol`` m, headings within 40 degrees; NaN if none).
+    One distance matrix per route ``a``, against every route's samples at once."""
     points, heading, nsamp = t.points, t.heading, t.nsamp
     R, S = points.shape[:2]
+    n = nsamp.tolist()
+    # every route's own samples, end to end, and where each lands in a [R, S] row
+    others = torch.cat([points[b, : n[b]] for b in range(R)])
+    others_heading = torch.cat([heading[b, : n[b]] for b in range(R)])
+    slots = torch.cat([b * S + torch.arange(n[b]) for b in range(R)])
 
-    smap = torch.full((R, R, S), math.nan, dtype=torch.float64)
+    smap = torch.full((R, R * S), math.nan, dtype=torch.float64)
     for a in range(R):
-        pa = points[a, : nsamp[a]]
-        ha = heading[a, : nsamp[a]]
-        for b in range(R):
-            pb = points[b, : nsamp[b]]
-            if a == b:
-                smap[a, b, : nsamp[b]] = torch.arange(int(nsamp[b]), dtype=torch.float64) * ds
-                continue
-            dist = torch.cdist(pb, pa)
-            dmin, k = dist.min(-1)
-            aligned = torch.cos(heading[b, : nsamp[b]] - ha[k]) > math.cos(math.radians(40))
-            ok = (dmin < tol) & aligned
-            smap[a, b, : nsamp[b]] = torch.where(ok, k.double() * ds, math.nan)
+        dmin, k = torch.cdist(others, points[a, : n[a]]).min(-1)
+        aligned = torch.cos(others_heading - heading[a, k]) > math.cos(math.radians(40))
+        smap[a, slots] = torch.where((dmin < tol) & aligned, k.double() * ds, math.nan)
+    smap = smap.view(R, R, S)
+    for a in range(R):
+        smap[a, a, : n[a]] = torch.arange(n[a], dtype=torch.float64) * ds
     return smap
 
 
@@ -675,6 +686,13 @@ def _lane_conflicts(net: RoadNetwork, clearance: float) -> list[_LaneConflict]:
 
     lane_conf: list[_LaneConflict] = list(net._manual)
     names = list(net.lanes)
+    fine: dict[str, Tensor] = {}  # lane -> its centreline every 0.25 m, made once
+
+    def fine_points(name: str) -> Tensor:
+        if name not in fine:
+            fine[name] = resample(net.lanes[name].points, 0.25)
+        return fine[name]
+
     for i, a in enumerate(names):
         for b in names[i + 1 :]:
             if b in net.successors[a] or a in net.successors[b]:
@@ -692,7 +710,7 @@ def _lane_conflicts(net: RoadNetwork, clearance: float) -> list[_LaneConflict]:
             )
             if not hits and not adjacent:
                 # near miss: centrelines that pass closer than the clearance also conflict
-                pa, pb = resample(la.points, 0.25), resample(lb.points, 0.25)
+                pa, pb = fine_points(a), fine_points(b)
                 dist = torch.cdist(pa, pb)
                 if float(dist.min()) < clearance:
                     ia, ib = divmod(int(dist.argmin()), dist.shape[1])
@@ -766,19 +784,17 @@ def _conflict_zones(pair: _PairConflicts, t: _RouteTables, ds: float,
     zones: _Zones = {}
     for (a, b), items in pair.items():
         out = []
+        sa_pts, sb_pts = points[a, : nsamp[a]], points[b, : nsamp[b]]
+        s_grid_a = torch.arange(int(nsamp[a]), dtype=torch.float64) * ds
+        s_grid_b = torch.arange(int(nsamp[b]), dtype=torch.float64) * ds
         for sa, sb, kind, ya in items:
-            sa_pts = points[a, : nsamp[a]]
-            sb_pts = points[b, : nsamp[b]]
-            s_grid_a = torch.arange(int(nsamp[a]), dtype=torch.float64) * ds
-            s_grid_b = torch.arange(int(nsamp[b]), dtype=torch.float64) * ds
             if kind == MERGE:
                 lo_b, hi_b = sb - window, sb
             elif kind == DIVERGE:
                 lo_b, hi_b = sb + ds, sb + window
             else:
                 lo_b, hi_b = sb - window, sb + window
-            other = sb_pts[(s_grid_b >= lo_b) & (s_grid_b <= hi_b)]
-            d = _min_dist(sa_pts, other)
+            d = _min_dist(sa_pts, sb_pts[(s_grid_b >= lo_b) & (s_grid_b <= hi_b)])
             if kind == DIVERGE:
                 s_in = sa
             else:
