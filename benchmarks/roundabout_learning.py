@@ -18,6 +18,10 @@ decisions per value), prints the table, and checks the driver-quality issue's ta
 
 Usage: ``python benchmarks/roundabout_learning.py [--minutes 30] [--out runs/bench-roundabout]``.
 Not a timed test: it prints what it measured and which targets were met or missed.
+``--checkpoint CKPT`` evaluates a file instead of training; ``--eval-seeds N`` repeats the
+aggressiveness sweep with N evaluation seeds and prints the accepted gap of each and pooled
+over them (a step of the dial at the demo's budget moves the gap about as much as two
+evaluations of one checkpoint differ: docs/pretrained.md's ladder).
 """
 
 from __future__ import annotations
@@ -47,15 +51,29 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/bench-roundabout"))
     parser.add_argument("--steps", type=int, default=1500, help="evaluation world steps")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="evaluate this checkpoint instead of training one (--minutes "
+                             "still picks the budget's targets)")
+    parser.add_argument("--eval-seeds", type=int, default=1,
+                        help="evaluate the aggressiveness sweep this many times (seeds "
+                             "SEED+1, SEED+2, ...) and also report the accepted gap pooled "
+                             "over them; the targets are checked on the first evaluation")
     args = parser.parse_args()
+    if args.eval_seeds < 1:
+        parser.error(f"--eval-seeds must be >= 1, got {args.eval_seeds}")
     print(f"machine: {platform.platform()}, {os.cpu_count()} CPUs, torch {torch.__version__}")
-    start = time.perf_counter()
-    # the shipped roundabout recipe (main job and pretrained model)
-    cli(["train", "--recipe", "roundabout", "--seconds", str(args.minutes * 60),
-         "--seed", str(args.seed), "--out", str(args.out), "--no-progress"])
-    print(f"trained for {time.perf_counter() - start:.0f} s")
+    checkpoint = args.checkpoint
+    if checkpoint is None:
+        start = time.perf_counter()
+        # the shipped roundabout recipe (main job and pretrained model)
+        cli(["train", "--recipe", "roundabout", "--seconds", str(args.minutes * 60),
+             "--seed", str(args.seed), "--out", str(args.out), "--no-progress"])
+        print(f"trained for {time.perf_counter() - start:.0f} s")
+        checkpoint = args.out / "checkpoint.pt"
+    elif not checkpoint.is_file():
+        parser.error(f"--checkpoint {checkpoint}: no such file")
     report = args.out / "report"
-    cli(["evaluate", str(args.out / "checkpoint.pt"), "--steps", str(args.steps),
+    cli(["evaluate", str(checkpoint), "--steps", str(args.steps),
          "--num-envs", "16", "--seed", str(args.seed + 1), "--report", str(report),
          "--env", "draw=False",
          "--sweep", "aggressiveness=" + ",".join(map(str, AGGR)),
@@ -103,6 +121,36 @@ def main() -> None:
     print("\ntargets:")
     for name, ok, detail in checks:
         print(f"  [{'met' if ok else 'MISSED'}] {name}: {detail}")
+    if args.eval_seeds > 1:
+        _pooled_gaps(args, checkpoint, [r["mean_entry_gap"] for r in learned_a])
+
+
+def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float]) -> None:
+    """The accepted gap over aggressiveness in ``--eval-seeds`` evaluations: how far one
+    evaluation's steps are from the evaluation's own noise."""
+    import json
+    import statistics
+
+    gaps = [first]
+    for k in range(2, args.eval_seeds + 1):
+        report = args.out / f"report-eval{k}"
+        cli(["evaluate", str(checkpoint), "--steps", str(args.steps), "--num-envs", "16",
+             "--seed", str(args.seed + k), "--report", str(report), "--env", "draw=False",
+             "--no-idm", "--no-gif", "--sweep", "aggressiveness=" + ",".join(map(str, AGGR))])
+        rows = json.loads((report / "metrics.json").read_text())["sweeps"]["aggressiveness"]
+        gaps.append([r["mean_entry_gap"] for r in rows["learned"]])
+    print(f"\naccepted entry gap over aggressiveness {AGGR}, {len(gaps)} evaluations "
+          f"(seeds {args.seed + 1}-{args.seed + len(gaps)}):")
+    for k, row in enumerate(gaps, start=1):
+        mark = "shrinks at every step" if _strictly([-g for g in row]) else "does not"
+        print(f"  evaluation {k}: " + " -> ".join(f"{g:.2f}" for g in row) + f" ({mark})")
+    pooled = [statistics.fmean(col) for col in zip(*gaps)]
+    spread = [statistics.stdev(col) for col in zip(*gaps)]
+    shrinking = sum(_strictly([-g for g in row]) for row in gaps)
+    print("  pooled: " + " -> ".join(f"{g:.2f}" for g in pooled)
+          + f" ({'shrinks at every step' if _strictly([-g for g in pooled]) else 'does not'}); "
+          f"sd between evaluations {min(spread):.2f}-{max(spread):.2f} s; "
+          f"{shrinking} of {len(gaps)} evaluations shrink at every step")
 
 
 if __name__ == "__main__":
