@@ -11,15 +11,18 @@ from microtraffic.envs import make
 from microtraffic.eval import evaluate_returns
 from microtraffic.nets import mlp_actor_critic
 
-# 150k frames take about 30-40 s with 2 workers on 2 cores. Seeds 0-7 at 120k-150k frames all
-# evaluated at 500 when this budget was chosen; the threshold is the usual "solved" bar.
+# One worker with a frame budget repeats a run bit for bit, so the outcome is the seed's, not
+# the scheduler's: two workers' interleaved updates made the same seed evaluate at 500 in one CI
+# run and at 186 in another (benchmarks/a3c_cartpole.py: two workers' frames to solve range
+# 66k-488k over seeds). 150k frames take about 40 s; seeds 0-5 all evaluated at 500 when this
+# budget was chosen. The threshold is the usual "solved" bar.
 FRAMES = 150_000
 
 
 @pytest.mark.slow
 def test_a3c_solves_cartpole(test_seed):
     env_factory = functools.partial(make, "gym", id="CartPole-v1", num_envs=8)
-    config = A3CConfig(num_workers=2, n_steps=5, lr=1e-3, total_frames=FRAMES, seed=test_seed)
+    config = A3CConfig(num_workers=1, n_steps=5, lr=1e-3, total_frames=FRAMES, seed=test_seed)
     trainer = A3C(env_factory, mlp_actor_critic, config, progress=False)
     result = trainer.train()
     assert result.frames >= FRAMES
