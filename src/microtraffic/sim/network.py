@@ -428,16 +428,16 @@ def vehicle_conflicts(net: Network, sizes: Sequence[tuple[float, float]]) -> Con
     lane_yield = net.lane_yield
     prints = [_footprints(net, float(length)) for length, _ in sizes]
     lanes = [set(r) for r in net.route_lanes]
-    made: dict[tuple[int, int, int, int], Tensor] = {}
+    contacts: dict[tuple[int, int, int, int], Tensor] = {}
 
     def contact_of(p: int, q: int, a: int, b: int) -> Tensor:
         """:func:`_contacts` of sizes p, q on routes a, b, each pair made once (the test is
         symmetric: b's against a's is the transpose)."""
-        if (p, q, a, b) not in made:
-            if (q, p, b, a) in made:
-                return made[(q, p, b, a)].T
-            made[(p, q, a, b)] = _contacts(prints[p][a], sizes[p], prints[q][b], sizes[q])
-        return made[(p, q, a, b)]
+        if (q, p, b, a) in contacts:
+            return contacts[(q, p, b, a)].T
+        if (p, q, a, b) not in contacts:
+            contacts[(p, q, a, b)] = _contacts(prints[p][a], sizes[p], prints[q][b], sizes[q])
+        return contacts[(p, q, a, b)]
 
     # per (ego size, other size, ego route, other route): (point, in, exit, kind, yields)
     items: dict[tuple[int, int, int, int], list[tuple[float, float, float, int, bool]]] = {}
