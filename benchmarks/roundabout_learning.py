@@ -21,7 +21,9 @@ Not a timed test: it prints what it measured and which targets were met or misse
 ``--checkpoint CKPT`` evaluates a file instead of training; ``--eval-seeds N`` repeats the
 aggressiveness sweep with N evaluation seeds and prints the accepted gap of each and pooled
 over them (a step of the dial at the demo's budget moves the gap about as much as two
-evaluations of one checkpoint differ: docs/pretrained.md's ladder).
+evaluations of one checkpoint differ: docs/pretrained.md's ladder). Beside the mean gap it
+prints the share of accepted gaps shorter than the recipe's danger time (4 s) per value, where
+the style's danger price acts.
 """
 
 from __future__ import annotations
@@ -34,10 +36,14 @@ from pathlib import Path
 
 import torch
 
+from microtraffic import recipes
 from microtraffic.cli import main as cli
+from microtraffic.eval.metrics import gap_share_below
 
 AGGR = [0.0, 0.25, 0.5, 0.75, 1.0]
 SPEEDS = [4.5, 5.5, 6.5, 7.5, 8.5]
+# the recipe's danger time: a calm driver pays for entering with a priority car nearer
+DANGER_GAP = float(recipes.load_recipe("roundabout")["env"]["kwargs"]["danger_time"])
 
 
 def _strictly(xs: list[float]) -> bool:
@@ -118,20 +124,27 @@ def main() -> None:
         ("calm drivers crash no more than aggressive ones", calm <= bold,
          f"{calm:.4f} at aggressiveness 0, {bold:.4f} at 1"),
     ]
+    shares = [gap_share_below(r["entry_gap_histogram"], DANGER_GAP) for r in learned_a]
+    print(f"\naccepted gaps shorter than {DANGER_GAP:g} s (the recipe's danger time, where the "
+          "style prices entering by 1 - aggressiveness) over aggressiveness "
+          f"{AGGR}: " + " -> ".join(f"{x:.1%}" for x in shares))
     print("\ntargets:")
     for name, ok, detail in checks:
         print(f"  [{'met' if ok else 'MISSED'}] {name}: {detail}")
     if args.eval_seeds > 1:
-        _pooled_gaps(args, checkpoint, [r["mean_entry_gap"] for r in learned_a])
+        _pooled_gaps(args, checkpoint, [r["mean_entry_gap"] for r in learned_a],
+                     [r["entry_gap_histogram"] for r in learned_a])
 
 
-def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float]) -> None:
+def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float],
+                 first_histograms: list[list[int]]) -> None:
     """The accepted gap over aggressiveness in ``--eval-seeds`` evaluations: how far one
     evaluation's steps are from the evaluation's own noise."""
     import json
     import statistics
 
     gaps = [first]
+    histograms = [first_histograms]
     for k in range(2, args.eval_seeds + 1):
         report = args.out / f"report-eval{k}"
         cli(["evaluate", str(checkpoint), "--steps", str(args.steps), "--num-envs", "16",
@@ -139,6 +152,7 @@ def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float])
              "--no-idm", "--no-gif", "--sweep", "aggressiveness=" + ",".join(map(str, AGGR))])
         rows = json.loads((report / "metrics.json").read_text())["sweeps"]["aggressiveness"]
         gaps.append([r["mean_entry_gap"] for r in rows["learned"]])
+        histograms.append([r["entry_gap_histogram"] for r in rows["learned"]])
     print(f"\naccepted entry gap over aggressiveness {AGGR}, {len(gaps)} evaluations "
           f"(seeds {args.seed + 1}-{args.seed + len(gaps)}):")
     for k, row in enumerate(gaps, start=1):
@@ -151,6 +165,9 @@ def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float])
           + f" ({'shrinks at every step' if _strictly([-g for g in pooled]) else 'does not'}); "
           f"sd between evaluations {min(spread):.2f}-{max(spread):.2f} s; "
           f"{shrinking} of {len(gaps)} evaluations shrink at every step")
+    pooled_hist = [[sum(b) for b in zip(*col)] for col in zip(*histograms)]
+    print(f"  shorter than {DANGER_GAP:g} s, pooled: "
+          + " -> ".join(f"{gap_share_below(h, DANGER_GAP):.1%}" for h in pooled_hist))
 
 
 if __name__ == "__main__":

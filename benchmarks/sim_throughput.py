@@ -240,6 +240,14 @@ Two ``--loop-only --quick --no-peers --threads 1`` runs after it, the machine id
 training worker's ratio to the env step 0.72, 0.73 at 1 lane; 0.71, 0.73 at 4; 0.68, 0.68 at
 16; 0.58, 0.61 at 64 (6,795 and 7,002 lane-steps/s, against 6,101-6,346 a session before).
 
+``--rounds N`` repeats the main job's rows N times, env step and training worker in turns, and
+prints the median ratio: single rounds of one checkout on this machine spread wider (0.53-0.88
+at 16 lanes in one run) than the loop's distance to its 0.7. ``--loop-only --quick --no-peers
+--threads 1 --rounds 5`` on a day the machine ran slower (a 64-lane env step 7.0-8.4 ms, the
+env build 7.3-10.0 s), median (min-max) ratio: 0.67 (0.64-0.77) at 1 lane, 0.75 (0.58-0.80)
+at 4, 0.68 (0.53-0.88) at 16, 0.65 (0.61-0.77) at 64: met at 4 lanes, short by 0.02-0.05
+elsewhere.
+
 Raster memory and allocation (``--raster-memory``: each row in a fresh process, 30 steps of
 random actions at 256 and 1024 roundabouts, 120 at 64, idle machine). Before: building a
 raster env peaked at 8.9 MB per roundabout, 22 observations' worth (a ``Bounded(0, 1)`` pixels
@@ -354,6 +362,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import time
 from collections.abc import Callable
 from typing import Any
@@ -617,6 +626,10 @@ def main() -> None:
                         help="also the training-loop rows in raster mode (16 and 64 lanes)")
     parser.add_argument("--loop-only", action="store_true",
                         help="only the main job's rows (env step against training worker)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="the main job's rows this many times, env step and training "
+                             "worker in turns, with the median ratio (this machine's runs "
+                             "vary more than the loop's distance to its target)")
     parser.add_argument("--tune-allocator", action="store_true",
                         help="call microtraffic.sim.raster.tune_allocator() first (glibc)")
     parser.add_argument("--raster-memory", action="store_true",
@@ -654,6 +667,8 @@ def main() -> None:
                                      args.probe_raster_rate[1])
         print(json.dumps(out))
         return
+    if args.rounds < 1:
+        parser.error(f"--rounds must be >= 1, got {args.rounds}")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.tune_allocator:
@@ -699,10 +714,18 @@ def main() -> None:
           "world's conflict tables; every worker pays it before its first step): "
           + " / ".join(f"{b:.2f}" for b in builds) + " s")
     for lanes in (1, 4, 16, 64):
-        env_rate = bench_recipe_env(lanes, seconds)
-        loop_rate = bench_training_loop(lanes, max(seconds * 3, 3.0))
-        print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
-              f"{loop_rate / env_rate:5.2f}  ({1e3 * lanes / env_rate:.2f} ms per env step)")
+        ratios = []
+        for _ in range(args.rounds):
+            env_rate = bench_recipe_env(lanes, seconds)
+            loop_rate = bench_training_loop(lanes, max(seconds * 3, 3.0))
+            ratios.append(loop_rate / env_rate)
+            print(f"  lanes={lanes:3d}: {env_rate:9,.0f} | {loop_rate:9,.0f} | "
+                  f"{ratios[-1]:5.2f}  ({1e3 * lanes / env_rate:.2f} ms per env step)",
+                  flush=True)
+        if args.rounds > 1:
+            print(f"  lanes={lanes:3d}: median ratio over {args.rounds} rounds "
+                  f"{statistics.median(ratios):.2f} (min {min(ratios):.2f}, "
+                  f"max {max(ratios):.2f})")
     if args.raster_loop:
         print("the same in raster mode (the paper's observation and net), agent-steps/s "
               f"({CARS} cars per lane): env step alone | one training worker | ratio | the "

@@ -11,6 +11,7 @@ from traffic_helpers import constant_driver, empty_world, merge_conflict, place
 from microtraffic.agents import IDMParams, IDMPolicy
 from microtraffic.envs.traffic import make_roundabout
 from microtraffic.eval import traffic_metrics
+from microtraffic.eval.metrics import gap_share_below
 from microtraffic.eval.safety import HORIZON, SafetyMeasures, SafetyRecorder
 from microtraffic.sim import roundabout
 
@@ -81,3 +82,20 @@ def test_idm_keeps_clear_of_conflicts_that_random_driving_creates():
     reckless = traffic_metrics(env, constant_driver(2), 300)["car"]  # always accelerate
     assert reckless.pet_below_1_5s > idm.pet_below_1_5s + 0.05
     assert reckless.ttc_below_1_5s > idm.ttc_below_1_5s + 0.05
+
+
+def test_the_accepted_gap_histogram_tells_the_short_gaps_from_the_mean():
+    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
+    idm = traffic_metrics(env, IDMPolicy(env, IDMParams()), 200)["car"]
+    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
+    reckless = traffic_metrics(env, constant_driver(2), 200)["car"]
+    for m in (idm, reckless):
+        assert len(m.entry_gap_histogram) == 20 and sum(m.entry_gap_histogram) > 30
+        assert m.to_dict()["entry_gap_histogram"] == m.entry_gap_histogram  # in metrics.json
+    # IDM waits for its critical gap; always accelerating takes whatever comes
+    assert reckless.entry_gap_share_below(2.0) > idm.entry_gap_share_below(2.0) + 0.1
+    assert gap_share_below([2, 1, 1] + [0] * 17, 1.0) == 0.75
+    assert math.isnan(gap_share_below([0] * 20, 4.0))
+    for bad in (1.2, 0.0, 10.0):
+        with pytest.raises(ValueError, match=rf"seconds={bad!r}; expected a multiple of 0.5"):
+            idm.entry_gap_share_below(bad)

@@ -2,9 +2,10 @@
 
 Per agent group, over a fixed number of world steps: the positive-ending ratio (arrived /
 ended), crash and timeout ratios, mean speed over the vehicle-steps on the road, mean travel
-time of the vehicles that arrived, the mean accepted gap at the conflict-zone entry, the
-throughput in vehicles per minute and environment, and the mean return of the vehicles that
-ended (the reward the policy was trained on, e.g. the style reward). On microtraffic's own
+time of the vehicles that arrived, the accepted gap at the conflict-zone entry (mean and
+histogram: a style shows in the short gaps, which the mean hides), the throughput in
+vehicles per minute and environment, and the mean return of the vehicles that ended (the
+reward the policy was trained on, e.g. the style reward). On microtraffic's own
 simulator also the surrogate safety measures of :mod:`microtraffic.eval.safety` (PET at
 merges and crossings, minimum time-to-collision per vehicle) and the crashed vehicles by type
 (:mod:`microtraffic.eval.crashes`: rear-end, at a conflict zone, other), NaN or 0 elsewhere.
@@ -13,6 +14,7 @@ merges and crossings, minimum time-to-collision per vehicle) and the crashed veh
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -23,8 +25,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from microtraffic.a3c.episodes import EpisodeReturns
 from microtraffic.eval.crashes import CrashRecorder
-from microtraffic.eval.safety import SafetyRecorder
+from microtraffic.eval.safety import BIN as GAP_BIN
+from microtraffic.eval.safety import HORIZON, SafetyMeasures, SafetyRecorder
 from microtraffic.sim.world import World
+
+GAP_BINS = round(HORIZON / GAP_BIN)  # the accepted-gap histogram's bins (the PET's)
 
 
 @dataclass
@@ -54,6 +59,8 @@ class TrafficMetrics:
     crashed_at_conflict: int = 0
     crashed_other: int = 0
     crashed_in_junction: int = 0  # inside a junction in the step before (the rest: outside)
+    # accepted gaps per 0.5 s from 0 s (the last bin holds 9.5 s and longer), as the PET's
+    entry_gap_histogram: list[int] = field(default_factory=list)
 
     @property
     def positive_ratio(self) -> float:
@@ -72,10 +79,27 @@ class TrafficMetrics:
         """Share of the crashed vehicles that crashed rear-end (NaN without crashes)."""
         return self.crashed_rear_end / self.crashed if self.crashed else math.nan
 
+    def entry_gap_share_below(self, seconds: float) -> float:
+        """Share of the accepted gaps shorter than ``seconds``: :func:`gap_share_below`."""
+        return gap_share_below(self.entry_gap_histogram, seconds)
+
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "positive_ratio": self.positive_ratio,
                 "crash_ratio": self.crash_ratio, "timeout_ratio": self.timeout_ratio,
                 "rear_end_share": self.rear_end_share}
+
+
+def gap_share_below(histogram: Sequence[int], seconds: float) -> float:
+    """Share of the gaps counted in ``histogram`` (``TrafficMetrics.entry_gap_histogram``, as
+    in metrics.json) that are shorter than ``seconds``, a multiple of the 0.5 s bins below the
+    last; NaN without gaps. Where the style's ``danger`` price acts (shorter than the env's
+    ``danger_time``), which the mean gap, weighed by the long gaps of a quiet ring, hides."""
+    bins = seconds / GAP_BIN
+    if not (0 < bins < GAP_BINS and abs(bins - round(bins)) < 1e-9):
+        raise ValueError(f"seconds={seconds!r}; expected a multiple of {GAP_BIN} s in "
+                         f"(0, {GAP_BIN * GAP_BINS:g})")
+    total = sum(histogram)
+    return sum(histogram[:round(bins)]) / total if total else math.nan
 
 
 class _Tally:
@@ -114,6 +138,7 @@ class _Tally:
             mean_speed=self.speed / self.steps if self.steps else math.nan,
             mean_travel_time=float(travel.mean()) if travel.numel() else math.nan,
             mean_entry_gap=float(gaps.mean()) if gaps.numel() else math.nan,
+            entry_gap_histogram=SafetyMeasures.histogram(gaps),
             throughput_per_min=self.arrived / minutes if minutes else math.nan,
             mean_return=(sum(self.ended_returns) / len(self.ended_returns)
                          if self.ended_returns else math.nan),
