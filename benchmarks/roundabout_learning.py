@@ -132,27 +132,25 @@ def main() -> None:
     for name, ok, detail in checks:
         print(f"  [{'met' if ok else 'MISSED'}] {name}: {detail}")
     if args.eval_seeds > 1:
-        _pooled_gaps(args, checkpoint, [r["mean_entry_gap"] for r in learned_a],
-                     [r["entry_gap_histogram"] for r in learned_a])
+        _pooled_gaps(args, checkpoint, learned_a)
 
 
-def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float],
-                 first_histograms: list[list[int]]) -> None:
-    """The accepted gap over aggressiveness in ``--eval-seeds`` evaluations: how far one
-    evaluation's steps are from the evaluation's own noise."""
+def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[dict]) -> None:
+    """The accepted gap over aggressiveness in ``--eval-seeds`` evaluations (``first``: the
+    first one's metrics.json rows): how far one evaluation's steps are from the evaluation's
+    own noise."""
     import json
     import statistics
 
-    gaps = [first]
-    histograms = [first_histograms]
+    evaluations = [first]
     for k in range(2, args.eval_seeds + 1):
         report = args.out / f"report-eval{k}"
         cli(["evaluate", str(checkpoint), "--steps", str(args.steps), "--num-envs", "16",
              "--seed", str(args.seed + k), "--report", str(report), "--env", "draw=False",
              "--no-idm", "--no-gif", "--sweep", "aggressiveness=" + ",".join(map(str, AGGR))])
         rows = json.loads((report / "metrics.json").read_text())["sweeps"]["aggressiveness"]
-        gaps.append([r["mean_entry_gap"] for r in rows["learned"]])
-        histograms.append([r["entry_gap_histogram"] for r in rows["learned"]])
+        evaluations.append(rows["learned"])
+    gaps = [[r["mean_entry_gap"] for r in rows] for rows in evaluations]
     print(f"\naccepted entry gap over aggressiveness {AGGR}, {len(gaps)} evaluations "
           f"(seeds {args.seed + 1}-{args.seed + len(gaps)}):")
     for k, row in enumerate(gaps, start=1):
@@ -165,7 +163,8 @@ def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[float],
           + f" ({'shrinks at every step' if _strictly([-g for g in pooled]) else 'does not'}); "
           f"sd between evaluations {min(spread):.2f}-{max(spread):.2f} s; "
           f"{shrinking} of {len(gaps)} evaluations shrink at every step")
-    pooled_hist = [[sum(b) for b in zip(*col)] for col in zip(*histograms)]
+    pooled_hist = [[sum(b) for b in zip(*(r["entry_gap_histogram"] for r in col))]
+                   for col in zip(*evaluations)]
     print(f"  shorter than {DANGER_GAP:g} s, pooled: "
           + " -> ".join(f"{gap_share_below(h, DANGER_GAP):.1%}" for h in pooled_hist))
 

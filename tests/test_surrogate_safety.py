@@ -72,23 +72,26 @@ def test_summary_shares_and_histograms():
     assert math.isnan(empty["pet_below_1_5s"]) and empty["pet_histogram"] == [0] * 20
 
 
-def test_idm_keeps_clear_of_conflicts_that_random_driving_creates():
+@pytest.fixture(scope="module")
+def idm_and_reckless():
+    """IDM and an always-accelerating driver on the same roundabouts, 300 steps each."""
     env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
     idm = traffic_metrics(env, IDMPolicy(env, IDMParams()), 300)["car"]
+    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
+    reckless = traffic_metrics(env, constant_driver(2), 300)["car"]
+    return idm, reckless
+
+
+def test_idm_keeps_clear_of_conflicts_that_random_driving_creates(idm_and_reckless):
+    idm, reckless = idm_and_reckless
     assert idm.pet_events > 100 and idm.ttc_vehicles > 100
     assert idm.pet_below_1_5s < 0.01 and idm.ttc_below_1_5s < 0.02
-
-    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
-    reckless = traffic_metrics(env, constant_driver(2), 300)["car"]  # always accelerate
     assert reckless.pet_below_1_5s > idm.pet_below_1_5s + 0.05
     assert reckless.ttc_below_1_5s > idm.ttc_below_1_5s + 0.05
 
 
-def test_the_accepted_gap_histogram_tells_the_short_gaps_from_the_mean():
-    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
-    idm = traffic_metrics(env, IDMPolicy(env, IDMParams()), 200)["car"]
-    env = make_roundabout(num_envs=4, dt=0.4, max_vehicle_steps=150, seed=0)
-    reckless = traffic_metrics(env, constant_driver(2), 200)["car"]
+def test_the_accepted_gap_histogram_tells_the_short_gaps_from_the_mean(idm_and_reckless):
+    idm, reckless = idm_and_reckless
     for m in (idm, reckless):
         assert len(m.entry_gap_histogram) == 20 and sum(m.entry_gap_histogram) > 30
         assert m.to_dict()["entry_gap_histogram"] == m.entry_gap_histogram  # in metrics.json
