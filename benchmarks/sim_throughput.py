@@ -326,14 +326,27 @@ compiled whole split into 8 graphs (the crash test's data-dependent ``nonzero``,
 draws) and was slower than eager: 7.89 against 4.32 ms at 1 lane. Neither comes near the 3x
 per-call cut, which needs fewer ops per step rather than faster ones.
 
-A cheaper tanh for the nets, tried and not kept. On this machine's CPU (AMD EPYC, AVX2)
+A cheaper tanh for the nets, tried twice and not kept. On this machine's CPU (AMD EPYC, AVX2)
 ``torch.tanh`` of a ``[5120, 64]`` float tensor, a 64-lane segment's hidden layer in the loss,
-took 1.15 ms where ``torch.sigmoid`` took 0.32 ms (``torch.utils.benchmark``, 1 thread), and
-the profiler put 30 % of the loss's forward and backward in ``aten::tanh``. The nets' four
-``nn.Tanh`` replaced by ``2 sigmoid(2x) - 1`` (an autograd function whose backward is
-``tanh_backward`` of its output; logits within 1.3e-7) changed one 64-lane segment's loss
-forward and backward from 24.8 to 24.4 ms (medians of six alternating rounds of ten, one
-process, idle machine) and the policy's step from 1.37 to 1.41 ms: nothing measurable in place.
+took 1.15 ms where ``torch.sigmoid`` took 0.32 ms (1 thread), and the profiler put 30 % of the
+loss's forward and backward in ``aten::tanh``. The first try, ``2 sigmoid(2x) - 1`` written
+with two fresh temporaries, changed one 64-lane segment's loss forward and backward from 24.8
+to 24.4 ms: nothing measurable. The reason was the allocator, not the math: two freed
+temporaries of 1.3 MB let glibc trim the heap, and the next call faulted the pages in again
+(that form cost 2.0-2.2 ms per call with the default allocator, 0.45 ms with
+``tune_allocator()``). The second try wrote it with one temporary worked in place
+(``torch.mul(x, 2).sigmoid_().mul_(2).sub_(1)``; with gradients an autograd function whose
+backward is ``tanh_backward`` of its output; within 2.5e-7 of ``torch.tanh``, the gradients
+within 1e-6): 0.43-0.48 ms per call without gradients, 0.83-0.87 ms forward and backward
+against 1.32-1.39 ms, and in one process, six alternating rounds: a 64-lane segment's loss
+forward and backward 23.1 -> 21.2 ms, the policy's sampling step 1.22 -> 1.11 ms, about 3 ms
+of a 120-ms segment (the loop's own rows vary by more than that between runs). It was not kept
+because the seeded learning test of the traffic nets (``tests/test_traffic_a3c.py``, 64 lanes,
+300k frames) then passed 7 of seeds 0-9 where it passes all ten: the safety margin against the
+safest constant driver came out 0.023 lower on average over the eight seeds run both ways
+(paired, -0.063 to +0.046). The functions agree to a few ulps and no mechanism was found, so
+this is likely a different draw of a chaotic run, but a 3 % step is not worth drivers that
+might be less safe until a wider comparison says otherwise.
 
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
