@@ -342,11 +342,11 @@ against 1.32-1.39 ms, and in one process, six alternating rounds: a 64-lane segm
 forward and backward 23.1 -> 21.2 ms, the policy's sampling step 1.22 -> 1.11 ms, about 3 ms
 of a 120-ms segment (the loop's own rows vary by more than that between runs). It was not kept
 because the seeded learning test of the traffic nets (``tests/test_traffic_a3c.py``, 64 lanes,
-300k frames) then passed 7 of seeds 0-9 where it passes all ten: the safety margin against the
-safest constant driver came out 0.023 lower on average over the eight seeds run both ways
-(paired, -0.063 to +0.046). The functions agree to a few ulps and no mechanism was found, so
-this is likely a different draw of a chaotic run, but a 3 % step is not worth drivers that
-might be less safe until a wider comparison says otherwise.
+300k frames) then passed 7 of seeds 0-9, all ten of which pass with torch's tanh: the safety
+margin against the safest constant driver came out 0.023 lower on average over the eight
+seeds run both ways (paired, -0.063 to +0.046). The functions agree to a few ulps and no
+mechanism was found, so this is likely a different draw of a chaotic run, but a 3 % step is not
+worth drivers that might be less safe until a wider comparison says otherwise.
 
 These are upper figures: the VM's two cores are shared. Earlier runs of the same features mode
 while a two-worker A3C training used both cores printed 379-471k at 1024 envs with 1 thread, and
