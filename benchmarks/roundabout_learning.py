@@ -22,8 +22,8 @@ Not a timed test: it prints what it measured and which targets were met or misse
 aggressiveness sweep with N evaluation seeds and prints the accepted gap of each and pooled
 over them (a step of the dial at the demo's budget moves the gap about as much as two
 evaluations of one checkpoint differ: docs/pretrained.md's ladder). Beside the mean gap it
-prints the share of accepted gaps shorter than the recipe's danger time (4 s) per value, where
-the style's danger price acts.
+prints the share of accepted gaps shorter than 4 s per value, the close entries a calm driver
+pays the most for (the ladder's shares are all counted below 4 s).
 """
 
 from __future__ import annotations
@@ -36,14 +36,13 @@ from pathlib import Path
 
 import torch
 
-from microtraffic import recipes
 from microtraffic.cli import main as cli
 from microtraffic.eval.metrics import gap_share_below
 
 AGGR = [0.0, 0.25, 0.5, 0.75, 1.0]
 SPEEDS = [4.5, 5.5, 6.5, 7.5, 8.5]
-# the recipe's danger time: a calm driver pays for entering with a priority car nearer
-DANGER_GAP = float(recipes.load_recipe("roundabout")["env"]["kwargs"]["danger_time"])
+# the ladder's close entries: accepted gaps shorter than this (s)
+SHORT_GAP = 4.0
 
 
 def _strictly(xs: list[float]) -> bool:
@@ -124,9 +123,9 @@ def main() -> None:
         ("calm drivers crash no more than aggressive ones", calm <= bold,
          f"{calm:.4f} at aggressiveness 0, {bold:.4f} at 1"),
     ]
-    shares = [gap_share_below(r["entry_gap_histogram"], DANGER_GAP) for r in learned_a]
-    print(f"\naccepted gaps shorter than {DANGER_GAP:g} s (the recipe's danger time, where the "
-          "style prices entering by 1 - aggressiveness) over aggressiveness "
+    shares = [gap_share_below(r["entry_gap_histogram"], SHORT_GAP) for r in learned_a]
+    print(f"\naccepted gaps shorter than {SHORT_GAP:g} s (close entries, which the style "
+          "prices by 1 - aggressiveness) over aggressiveness "
           f"{AGGR}: " + " -> ".join(f"{x:.1%}" for x in shares))
     print("\ntargets:")
     for name, ok, detail in checks:
@@ -165,8 +164,8 @@ def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[dict]) 
           f"{shrinking} of {len(gaps)} evaluations shrink at every step")
     pooled_hist = [[sum(b) for b in zip(*(r["entry_gap_histogram"] for r in col))]
                    for col in zip(*evaluations)]
-    print(f"  shorter than {DANGER_GAP:g} s, pooled: "
-          + " -> ".join(f"{gap_share_below(h, DANGER_GAP):.1%}" for h in pooled_hist))
+    print(f"  shorter than {SHORT_GAP:g} s, pooled: "
+          + " -> ".join(f"{gap_share_below(h, SHORT_GAP):.1%}" for h in pooled_hist))
 
 
 if __name__ == "__main__":

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from microtraffic import transforms
 from microtraffic.a3c import ActorCritic
 from microtraffic.envs import make
+from microtraffic.film import FiLMMLP
 from microtraffic.nets import mlp_actor_critic, multiagent_mlp_actor_critic
 from microtraffic.objectives import A3CLoss
 
@@ -81,3 +84,41 @@ def test_flat_observation_required():
     env = make("roundabout", num_envs=1)
     with pytest.raises(ValueError, match="expects a flat vector"):
         mlp_actor_critic(env, observation_key=("car", "observation"))
+
+
+def test_film_net_starts_as_the_plain_mlp_and_lets_the_condition_scale_its_units():
+    torch.manual_seed(0)
+    net = FiLMMLP(6, 3, [8, 8], n_condition=2)
+    x = torch.randn(4, 5, 6)
+    l1, l2 = net.layers
+    plain = net.out(torch.tanh(l2(torch.tanh(l1(x)))))
+    torch.testing.assert_close(net(x), plain)  # gamma = beta = 0 at the start
+    with torch.no_grad():
+        for film in net.films:
+            film.weight.normal_()
+    other = x.clone()
+    other[..., -2:] += 1.0  # another style, the same traffic
+    gain = (net(other) - net(x)).abs().amax()
+    with torch.no_grad():
+        for film in net.films:
+            film.weight.zero_()
+    assert gain > 2 * (net(other) - net(x)).abs().amax()  # the modulation adds to the input's
+    with pytest.raises(ValueError, match="n_condition=6"):
+        FiLMMLP(6, 3, [8], n_condition=6)
+    with pytest.raises(ValueError, match="at least one positive hidden size"):
+        FiLMMLP(6, 3, [])
+
+
+def test_style_film_nets_need_the_style_and_shared_parameters():
+    plain = make("roundabout", num_envs=2, typologies={"car": 3}, seed=0)
+    with pytest.raises(ValueError, match="needs the style transform"):
+        multiagent_mlp_actor_critic(plain, style_film=True)
+    styled = TransformedEnv(plain, transforms.make("style", seed=0))
+    with pytest.raises(ValueError, match="needs share_params=True"):
+        multiagent_mlp_actor_critic(styled, share_params=False, style_film=True)
+    actor, critic = multiagent_mlp_actor_critic(styled, style_film=True)["car"]
+    assert isinstance(actor.module[0].module, FiLMMLP)
+    td = styled.reset()
+    actor(td)
+    critic(td)
+    assert td["car", "logits"].shape == (2, 3, 3) and td["car", "state_value"].shape == (2, 3, 1)

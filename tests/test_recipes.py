@@ -54,6 +54,7 @@ def test_a_recipe_file_by_path(tmp_path):
     ('[env]\nname = "gym"\n[trainer]\nx = 1\n', r"unknown section\(s\) \['trainer'\]"),
     ('[env]\nname = "gym"\n[a3c]\nnsteps = 3\n', r"unknown \[a3c\] option\(s\) \['nsteps'\]"),
     ('[env]\nname = "gym"\n[budget]\nminutes = 3\n', r"unknown \[budget\] key\(s\) \['minutes'\]"),
+    ('[env]\nname = "gym"\n[nets]\nfilm = true\n', r"unknown \[nets\] key\(s\) \['film'\]"),
     ('[env]\nkwargs = {}\n', r"\[env\] needs a name"),
     ('[env\nname = "gym"\n', "is not valid TOML"),
 ])
@@ -105,3 +106,22 @@ def test_an_override_that_names_one_layout_replaces_the_recipes_draw():
     spec = recipes.env_spec_of(checkpoint, radius=20.0, num_envs=1)
     env = recipes.env_factory({"env": spec})()
     assert env.base_env.world.net.num_parts == 1 and env.base_env.world.n_entries == 3
+
+
+def test_a_style_film_recipe_trains_and_its_checkpoint_evaluates(tmp_path):
+    path = tmp_path / "film.toml"
+    path.write_text('[env]\nname = "roundabout"\n[env.kwargs]\nnum_envs = 2\n'
+                    'typologies = { car = 3 }\n[[env.transforms]]\nname = "style"\n'
+                    '[nets]\nhidden = [16, 16]\nstyle_film = true\n'
+                    '[a3c]\nn_steps = 5\nnum_workers = 1\n[budget]\nframes = 200\n')
+    out = tmp_path / "run"
+    assert main(["train", "--recipe", str(path), "--out", str(out), "--no-progress"]) == 0
+    data = load_checkpoint(out / "checkpoint.pt")
+    assert data["meta"]["nets"]["style_film"] is True
+    policy = recipes.load_policy(out / "checkpoint.pt")
+    assert any("films" in name for name, _ in policy.actors["car"].named_parameters())
+    assert main(["evaluate", str(out / "checkpoint.pt"), "--sweep", "aggressiveness=0,1",
+                 "--steps", "20"]) == 0
+    bad = recipes.load_recipe(path) | {"nets": {"factory": "raster", "style_film": True}}
+    with pytest.raises(ValueError, match="needs the nets factory 'auto' or 'multiagent-mlp'"):
+        recipes.nets_factory(bad)

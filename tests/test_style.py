@@ -13,13 +13,15 @@ from microtraffic.transforms.style import DEFAULT_WEIGHTS, DrivingStyle
 
 
 def _env(**style):
-    base = make("roundabout", num_envs=3, typologies={"car": 6}, seed=0)
+    # the recipe's danger time: the danger and short-gap terms fire in a short rollout
+    base = make("roundabout", num_envs=3, typologies={"car": 6}, seed=0, danger_time=4.0)
     return TransformedEnv(base, transforms.make("style", seed=1, **style))
 
 
 @pytest.fixture(scope="module")
 def rollout():
-    env = _env(weights={"slow": 0.05})  # the slow term priced, so its formula is checked
+    # the slow and short-gap terms priced, so their formula is checked
+    env = _env(weights={"slow": 0.05, "short_gap": 0.3})
     torch.manual_seed(0)
     return env, env.rollout(250, break_when_any_done=False)
 
@@ -71,14 +73,15 @@ def test_reward_is_the_documented_formula(rollout):
     speed = torch.where(acted, speed, torch.zeros_like(speed))
     slow = -((v_star - nxt["info", "speed"]).clamp(min=0) / v_star).clamp(max=1.0)
     slow = torch.where(acted, slow, torch.zeros_like(slow))
-    w = {**DEFAULT_WEIGHTS, "slow": 0.05}
+    w = {**DEFAULT_WEIGHTS, "slow": 0.05, "short_gap": 0.3}
     expected = (w["goal"] * t["goal"] + w["crash"] * t["crash"]
                 + (1 - a) * (w["danger"] * t["danger"]
-                             + w["yield_violation"] * t["yield_violation"])
+                             + w["yield_violation"] * t["yield_violation"]
+                             + w["short_gap"] * t["short_gap"])
                 + w["indecision"] * t["indecision"] + w["speed"] * speed
                 + a * w["slow"] * slow)
     torch.testing.assert_close(t["slow"], slow)
-    assert (slow < 0).any()  # the rollout did exercise the slow term
+    assert (slow < 0).any() and (t["short_gap"] < 0).any()  # both terms were exercised
     torch.testing.assert_close(nxt["reward"], expected)
     assert (nxt["reward"][~acted] == 0).all()
     assert t["crash"].abs().sum() > 0  # the rollout did exercise a crash term

@@ -276,6 +276,27 @@ def test_tailgate_term_prices_following_closer_than_a_comfortable_stop():
     assert NEUTRAL_WEIGHTS["tailgate"] == 0  # priced only where a style or the env's weights say
 
 
+def test_short_gap_term_grades_the_accepted_gap_over_the_danger_time():
+    """``short_gap`` is ``-(1 - gap / danger_time)`` at a crossing with a priority vehicle
+    nearer than ``danger_time`` s, 0 at a longer gap, without one and for empty slots: the
+    ``danger`` event graded, fired on the same crossings."""
+    env = envs.make("roundabout", num_envs=6, seed=1, density=0.5, danger_time=6.0,
+                    reward_weights={"short_gap": 0.7})
+    torch.manual_seed(0)
+    rollout = env.rollout(300, random_driver(), break_when_any_done=False)
+    acted, td = rollout["car", "mask"][..., None], rollout["next", "car"]
+    gap, terms = td["info", "entry_gap"], td["reward_terms"]
+    short = terms["short_gap"]
+    crossed = ~gap.isnan()
+    torch.testing.assert_close(short[crossed], -(1 - gap[crossed] / 6.0).clamp_min(0))
+    assert (short[~crossed] == 0).all() and (short[~acted] == 0).all() and (short >= -1).all()
+    assert torch.equal(short < 0, terms["danger"] < 0)  # both fire on gaps under 6 s
+    assert (short < -0.5).any() and ((short > -0.5) & (short < 0)).any()  # graded, not binary
+    weights = {**NEUTRAL_WEIGHTS, "short_gap": 0.7}
+    torch.testing.assert_close(td["reward"], sum(weights[t] * terms[t] for t in REWARD_TERMS))
+    assert NEUTRAL_WEIGHTS["short_gap"] == 0  # priced only where a style or the env's weights say
+
+
 def test_world_horizon_truncates_the_root():
     env = envs.make("roundabout", num_envs=2, seed=0, max_steps=5)
     td = env.rollout(5, break_when_any_done=False)

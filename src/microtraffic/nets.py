@@ -20,6 +20,7 @@ from torchrl.modules import MLP, MultiAgentMLP, ProbabilisticActor, TanhNormal, 
 from torchrl.modules.distributions import OneHotCategorical
 
 from microtraffic.categorical_actor import CategoricalActor
+from microtraffic.film import FiLMMLP
 from microtraffic.shared_mlp import SharedMultiAgentMLP
 
 __all__ = [
@@ -131,13 +132,16 @@ def multiagent_mlp_actor_critic(
     activation: str = "tanh",
     share_params: bool = True,
     observation_key: str = "observation",
+    style_film: bool = False,
 ) -> dict[str, tuple[ProbabilisticActor, ValueOperator]]:
     """One actor and one critic per agent group (= typology), each a ``MultiAgentMLP``.
 
     ``share_params=True`` (default) is the thesis's parameter sharing (Fig. 2.5c): one set of
     weights serves every agent of a group. ``False`` gives each agent its own parameters.
     Critics are decentralised: each agent's value sees only its own observation, as each A3C
-    agent's does.
+    agent's does. ``style_film=True`` builds shared :class:`~microtraffic.film.FiLMMLP` nets
+    instead, whose hidden layers the driving style (the observation's last two entries, as
+    the ``style`` transform appends them) scales and shifts.
     """
     act = _activation(activation)
     hidden = tuple(int(h) for h in hidden)
@@ -145,14 +149,21 @@ def multiagent_mlp_actor_critic(
     groups = agent_groups(env)
     if not groups:
         raise ValueError("multiagent_mlp_actor_critic needs a multi-agent env with agent groups")
+    if style_film and not share_params:
+        raise ValueError("style_film=True needs share_params=True (one net for every agent)")
     for group in groups:
         obs_key = (group, observation_key)
         obs_spec = env.observation_spec[obs_key]
         n_agents, n_in = obs_spec.shape[-2], obs_spec.shape[-1]
         action_key = (group, "action")
         action_spec = env.full_action_spec[action_key]
+        if style_film and "style" not in env.observation_spec[group].keys():
+            raise ValueError(f"style_film=True needs the style transform on the env: group "
+                             f"{group!r} has no style in its observation")
 
-        def mlp(n_out: int, n_in: int = n_in, n_agents: int = n_agents) -> MultiAgentMLP:
+        def mlp(n_out: int, n_in: int = n_in, n_agents: int = n_agents) -> nn.Module:
+            if style_film:
+                return FiLMMLP(n_in, n_out, hidden, act, n_condition=2)
             return _multiagent_mlp(n_agent_inputs=n_in, n_agent_outputs=n_out,
                                    n_agents=n_agents, share_params=share_params,
                                    num_cells=hidden, activation_class=act)
@@ -258,9 +269,14 @@ def traffic_actor_critic(
     env: EnvBase,
     share_params: bool = True,
     hidden: Sequence[int] = (64, 64),
+    style_film: bool = False,
 ) -> dict[str, tuple[TensorDictModule, TensorDictModule]]:
-    """The default nets of a traffic env: the paper's raster net in raster mode, else an MLP."""
+    """The default nets of a traffic env: the paper's raster net in raster mode, else an MLP
+    (``style_film``: the style-modulated one, :func:`multiagent_mlp_actor_critic`)."""
     groups = agent_groups(env)
     if groups and "pixels" in env.observation_spec[groups[0]].keys():
+        if style_film:
+            raise ValueError("style_film=True is for the features-mode MLP, not the raster net")
         return raster_actor_critic(env, share_params=share_params)
-    return multiagent_mlp_actor_critic(env, hidden=hidden, share_params=share_params)
+    return multiagent_mlp_actor_critic(env, hidden=hidden, share_params=share_params,
+                                       style_film=style_film)

@@ -20,6 +20,9 @@ signed terms, so the reward is a weighted sum with non-negative weights:
   (:func:`~microtraffic.sim.features.braking_to_leader`) and ``b_c`` IDM's comfortable
   deceleration, 2 m/s^2: following closer than a comfortable stop allows costs before the
   rear-end crash does, which is otherwise the only signal (neutral weight 0).
+* ``short_gap``: ``-max(1 - g / danger_time, 0)`` for crossing a give-way line with the nearest
+  priority vehicle ``g`` s away (the accepted gap), 0 without one: the ``danger`` event graded,
+  so that a longer gap always costs less, not only one past ``danger_time`` (neutral weight 0).
 
 :func:`combine` is the only place where terms and weights meet. Weights are the env's
 (``reward_weights``, default :data:`NEUTRAL_WEIGHTS`), or per vehicle where an input carries
@@ -40,7 +43,7 @@ __all__ = ["REWARD_TERMS", "NEUTRAL_WEIGHTS", "MIN_TARGET_SPEED", "COMFORT_BRAKE
            "combine"]
 
 REWARD_TERMS: tuple[str, ...] = ("goal", "crash", "danger", "yield_violation", "indecision",
-                                 "speed", "slow", "tailgate")
+                                 "speed", "slow", "tailgate", "short_gap")
 NEUTRAL_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
@@ -50,16 +53,19 @@ NEUTRAL_WEIGHTS: dict[str, float] = {
     "speed": 0.01,
     "slow": 0.0,
     "tailgate": 0.0,
+    "short_gap": 0.0,
 }
 MIN_TARGET_SPEED = 0.1  # m/s: floor of the target speed in the speed term's denominator
 COMFORT_BRAKE = 2.0  # m/s^2: IDM's comfortable deceleration (agents.IDMParams.comfort_brake)
 
 
 def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor,
-                 needed_braking: Tensor | None = None) -> dict[str, Tensor]:
+                 needed_braking: Tensor | None = None,
+                 danger_time: float | None = None) -> dict[str, Tensor]:
     """The signed terms ``[E, N]`` of a step (see the module docstring); ``needed_braking``
     (m/s^2, ``[E, N]``) is the braking behind the leader after the step, ``None`` for an env
-    that does not measure it (its ``tailgate`` term is then 0)."""
+    that does not measure it (its ``tailgate`` term is then 0); ``danger_time`` (s) the env's,
+    which grades ``short_gap`` (``None``: that term is 0)."""
     target = target_speed.clamp_min(MIN_TARGET_SPEED)
     off_target = -((speed - target).abs() / target).clamp_max(1.0)
     below_target = -((target - speed).clamp_min(0.0) / target).clamp_max(1.0)
@@ -67,6 +73,9 @@ def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor,
     tailgate = zeros if needed_braking is None else torch.where(
         out.acted, -((needed_braking - COMFORT_BRAKE).clamp_min(0.0) / COMFORT_BRAKE)
         .clamp_max(1.0), zeros)
+    short_gap = zeros if danger_time is None else torch.where(
+        out.acted & ~out.entry_gap.isnan(), -(1.0 - out.entry_gap / danger_time).clamp_min(0.0),
+        zeros)
     return {
         "goal": out.arrived.float(),
         "crash": -out.crashed.float(),
@@ -76,6 +85,7 @@ def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor,
         "speed": torch.where(out.acted, off_target, zeros),
         "slow": torch.where(out.acted, below_target, zeros),
         "tailgate": tailgate,
+        "short_gap": short_gap,
     }
 
 

@@ -383,7 +383,7 @@ class TrafficEnv(EnvBase):
         out = w.step(accel)
         it = w.interaction
         needed = braking_to_leader(w.v, it.leader_gap, it.leader_speed)
-        terms = reward_terms(out, w.v, w.target_speed, needed)
+        terms = reward_terms(out, w.v, w.target_speed, needed, w.danger_time)
         reward = combine(terms, self._weights(tensordict))
         root_trunc = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
         truncated = out.timed_out

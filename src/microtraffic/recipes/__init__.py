@@ -34,6 +34,7 @@ from microtraffic import envs, nets
 NETS_FACTORIES = ("auto", "mlp", "multiagent-mlp", "raster")
 SECTIONS = ("env", "nets", "a3c", "budget")
 BUDGET_KEYS = ("frames", "seconds")
+NETS_KEYS = ("factory", "hidden", "activation", "share_params", "style_film")
 
 
 def available_recipes() -> list[str]:
@@ -46,7 +47,7 @@ def load_recipe(name_or_path: str | os.PathLike[str]) -> dict[str, Any]:
     """A shipped recipe by name (``"roundabout"``) or a TOML file by path, checked.
 
     Returns ``{"name", "env": {"name", "kwargs", "transforms": [[name, kwargs], ...]}, "nets",
-    "a3c", "budget"}``; unknown sections, A3C options or budget keys are errors.
+    "a3c", "budget"}``; unknown sections, nets keys, A3C options or budget keys are errors.
     """
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
@@ -80,6 +81,10 @@ def _checked(raw: dict[str, Any], label: str) -> dict[str, Any]:
         if not isinstance(t, Mapping) or "name" not in t:
             raise ValueError(f"recipe {label!r}: each [[env.transforms]] needs a name, got {t!r}")
         transforms.append([t["name"], dict(t.get("kwargs", {}))])
+    bad = sorted(set(raw.get("nets", {})) - set(NETS_KEYS))
+    if bad:
+        raise ValueError(f"recipe {label!r}: unknown [nets] key(s) {bad}; expected some of "
+                         f"{list(NETS_KEYS)}")
     fields = set(A3CConfig.__dataclass_fields__) - {"total_frames", "max_seconds"}
     a3c = dict(raw.get("a3c", {}))
     bad = sorted(set(a3c) - fields)
@@ -108,9 +113,14 @@ def is_multiagent(env: EnvBase) -> bool:
     return "reward" not in env.reward_keys
 
 
-def _auto(env: EnvBase, hidden: tuple[int, ...], activation: str, share_params: bool) -> Any:
+def _auto(env: EnvBase, hidden: tuple[int, ...], activation: str, share_params: bool,
+          style_film: bool = False) -> Any:
     if is_multiagent(env):
-        return nets.traffic_actor_critic(env, share_params=share_params, hidden=hidden)
+        return nets.traffic_actor_critic(env, share_params=share_params, hidden=hidden,
+                                         style_film=style_film)
+    if style_film:
+        raise ValueError("style_film = true is for multi-agent traffic envs with the style "
+                         "transform")
     return nets.mlp_actor_critic(env, hidden=hidden, activation=activation)
 
 
@@ -120,13 +130,18 @@ def nets_factory(recipe: Mapping[str, Any]) -> Callable[[EnvBase], Any]:
     hidden = tuple(spec.get("hidden", (64, 64)))
     activation = spec.get("activation", "tanh")
     share = bool(spec.get("share_params", True))
+    film = bool(spec.get("style_film", False))
+    if film and name not in ("auto", "multiagent-mlp"):
+        raise ValueError(f"style_film = true needs the nets factory 'auto' or "
+                         f"'multiagent-mlp', got {name!r}")
     if name == "auto":
-        return functools.partial(_auto, hidden=hidden, activation=activation, share_params=share)
+        return functools.partial(_auto, hidden=hidden, activation=activation, share_params=share,
+                                 style_film=film)
     if name == "mlp":
         return functools.partial(nets.mlp_actor_critic, hidden=hidden, activation=activation)
     if name == "multiagent-mlp":
         return functools.partial(nets.multiagent_mlp_actor_critic, hidden=hidden,
-                                 activation=activation, share_params=share)
+                                 activation=activation, share_params=share, style_film=film)
     if name == "raster":
         return functools.partial(nets.raster_actor_critic, share_params=share)
     raise ValueError(f"unknown nets factory {name!r}; expected one of {list(NETS_FACTORIES)}")

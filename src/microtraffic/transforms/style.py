@@ -7,7 +7,8 @@ env combines its named reward terms (:mod:`microtraffic.envs.reward`), so each d
 rewarded for its own personality:
 
     reward = w_goal * goal + w_crash * crash
-             + (1 - aggressiveness) * (w_danger * danger + w_yield * yield_violation)
+             + (1 - aggressiveness) * (w_danger * danger + w_yield * yield_violation
+                                       + w_short_gap * short_gap)
              + w_indecision * indecision + w_speed * speed + aggressiveness * w_slow * slow
              + w_tailgate * tailgate
 
@@ -62,9 +63,10 @@ DEFAULT_WEIGHTS: dict[str, float] = {
     "speed": 0.02,
     "slow": 0.0,
     "tailgate": 0.0,
+    "short_gap": 0.0,
 }
 # the terms whose weight falls as aggressiveness rises, and those whose weight rises with it
-CAUTION_TERMS = ("danger", "yield_violation")
+CAUTION_TERMS = ("danger", "yield_violation", "short_gap")
 HURRY_TERMS = ("slow",)
 
 

@@ -869,7 +869,7 @@ class SumoEnv(EnvBase):
                          timed_out=timed_out, danger=danger, yield_violation=violation,
                          standing=standing, travel_time=travel, entry_gap=entry_gap)
         needed = braking_to_leader(st.v, it.leader_gap, it.leader_speed)
-        terms = reward_terms(out, st.v, st.target_speed, needed)
+        terms = reward_terms(out, st.v, st.target_speed, needed, self.config.danger_time)
         reward = combine(terms, self._weights(tensordict))
         root_trunc = torch.zeros(1, 1, dtype=torch.bool)
         root_term = torch.zeros(1, 1, dtype=torch.bool)
