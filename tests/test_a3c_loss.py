@@ -128,6 +128,53 @@ def test_single_agent_matches_algorithm_4(reduction, masked, estimator):
     assert set(out.keys()) == {"loss_objective", "loss_critic"}
 
 
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("estimator", ["td1", "gae_lambda_1"])
+def test_normalize_advantage_standardises_over_the_valid_entries_only(masked, estimator):
+    """Line 21 with the segment's advantages standardised over the entries the mask keeps (a
+    masked entry moves neither their mean nor their spread); line 22 is untouched."""
+    actor, critic = _nets()
+    _, _, _, terminated, truncated, _ = _segment()
+    td = _segment_td()
+    td["next", "reward"][0, 2] = 50.0  # the masked step: it would dominate the spread
+    mask = torch.tensor([[True, True, False, True, True]])
+    if masked:
+        td["valid"] = mask
+    kw = dict(entropy_coeff=0.0, critic_coeff=1.0, mask_key="valid" if masked else None)
+    loss = A3CLoss(actor, critic, normalize_advantage=True, **kw)
+    if estimator == "td1":
+        loss.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    else:
+        loss.make_value_estimator(ValueEstimators.GAE, gamma=GAMMA, lmbda=1.0)
+    out = loss(td)
+
+    obs = td["observation"]
+    with torch.no_grad():
+        v = critic.module(obs)
+        R = _returns(td["next", "reward"], terminated, truncated,
+                     critic.module(td["next", "observation"]))
+    logits = actor.module[0].module(obs)
+    logp = torch.distributions.Categorical(logits=logits).log_prob(td["action"])
+    adv = (R - v).squeeze(-1)
+    keep = mask if masked else torch.ones_like(mask)
+    std = (adv - adv[keep].mean()) / (adv[keep].std() + 1e-8)
+    w = keep.float()
+    torch.testing.assert_close(out["loss_objective"], (-(logp * std) * w).sum() / w.sum())
+    vl = (R - critic.module(obs)).pow(2).squeeze(-1)
+    torch.testing.assert_close(out["loss_critic"], (vl * w).sum() / w.sum())
+    plain = A3CLoss(actor, critic, **kw)
+    plain.make_value_estimator(ValueEstimators.TD1, gamma=GAMMA)
+    assert not torch.allclose(plain(td)["loss_objective"], out["loss_objective"])
+
+
+def test_normalize_advantage_and_a_running_advantage_norm_are_refused_together():
+    from torchrl.modules import RunningValueNorm
+
+    actor, critic = _nets()
+    with pytest.raises(ValueError, match="normalize_advantage=True and an advantage_norm"):
+        A3CLoss(actor, critic, normalize_advantage=True, advantage_norm=RunningValueNorm())
+
+
 def test_entropy_outputs_and_gradients_reach_both_nets():
     actor, critic = _nets()
     td = _segment_td()

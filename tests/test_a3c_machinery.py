@@ -185,6 +185,7 @@ def test_checkpoint_with_pickled_objects_is_refused(tmp_path):
     ({"lr_schedule": "cosine"}, r"lr_schedule='cosine'; expected one of \['constant', 'linear'\]"),
     ({"total_frames": None, "max_seconds": None}, "no budget"),
     ({"gae_lambda": 1.5}, r"gae_lambda=1.5; expected a value in \[0, 1\] or None"),
+    ({"normalize_advantage": "yes"}, "normalize_advantage='yes'; expected true or false"),
 ])
 def test_bad_config_fails_before_any_process(kw, pattern):
     with pytest.raises(ValueError, match=pattern):

@@ -232,12 +232,9 @@ def test_a_policy_is_evaluated_on_another_layout_by_overriding_env_options(capsy
 
 
 # -- GAE(lambda) instead of n-step returns --------------------------------------------------
-def test_gae_lambda_one_is_algorithm_4_and_a_smaller_lambda_changes_the_advantages(tmp_path):
-    """On a collected traffic segment (a group, its vehicle mask, ends mid-segment), the worker's
-    loss with ``gae_lambda=1`` equals Algorithm 4's n-step one; 0.9 is another estimate."""
+def _traffic_segment():
+    """The traffic nets and one collected 4-lane, 30-step segment of the styled roundabout."""
     from torchrl.collectors import Collector
-
-    from microtraffic.a3c.worker import make_loss
 
     torch.manual_seed(0)
     env = styled_roundabout(4, seed=0)
@@ -245,6 +242,15 @@ def test_gae_lambda_one_is_algorithm_4_and_a_smaller_lambda_changes_the_advantag
     collector = Collector(env, actor, frames_per_batch=4 * 30, total_frames=-1)
     segment = next(iter(collector))
     collector.shutdown()
+    return actor, critic, segment
+
+
+def test_gae_lambda_one_is_algorithm_4_and_a_smaller_lambda_changes_the_advantages(tmp_path):
+    """On a collected traffic segment (a group, its vehicle mask, ends mid-segment), the worker's
+    loss with ``gae_lambda=1`` equals Algorithm 4's n-step one; 0.9 is another estimate."""
+    from microtraffic.a3c.worker import make_loss
+
+    actor, critic, segment = _traffic_segment()
     assert segment["next", "car", "done"].any()  # vehicles end inside the segment
     losses = {}
     for lam in (None, 1.0, 0.9):
@@ -258,3 +264,22 @@ def test_gae_lambda_one_is_algorithm_4_and_a_smaller_lambda_changes_the_advantag
     assert main(["train", "gym", "id=CartPole-v1", "num_envs=4", "--workers", "1", "--frames",
                  "200", "--gae-lambda", "0.95", "--out", str(tmp_path), "--no-progress"]) == 0
     assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["gae_lambda"] == 0.95
+
+
+def test_normalize_advantage_reaches_the_loss_of_a_traffic_segment_and_the_run(tmp_path):
+    """On a collected traffic segment (its vehicle mask, ends mid-segment) the worker's loss with
+    ``normalize_advantage`` changes the policy's loss only; the CLI flag reaches the config."""
+    from microtraffic.a3c.worker import make_loss
+
+    actor, critic, segment = _traffic_segment()
+    losses = {}
+    for norm in (False, True):
+        loss = make_loss(A3CConfig(total_frames=1, gamma=0.98, normalize_advantage=norm),
+                         actor, critic, "car")
+        losses[norm] = {k: v.detach() for k, v in loss(segment.clone()).items()}
+    for key in ("loss_critic", "loss_entropy"):
+        torch.testing.assert_close(losses[True][key], losses[False][key])
+    assert not torch.allclose(losses[True]["loss_objective"], losses[False]["loss_objective"])
+    assert main(["train", "gym", "id=CartPole-v1", "num_envs=4", "--workers", "1", "--frames",
+                 "200", "--normalize-advantage", "--out", str(tmp_path), "--no-progress"]) == 0
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["normalize_advantage"] is True

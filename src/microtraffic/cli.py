@@ -65,6 +65,7 @@ HYPER: dict[str, tuple[str, Any]] = {
     "n_steps": ("n_steps", 5),
     "gamma": ("gamma", 0.99),
     "gae_lambda": ("gae_lambda", None),
+    "normalize_advantage": ("normalize_advantage", False),
     "lr": ("lr", 1e-3),
     "lr_schedule": ("lr_schedule", "constant"),
     "optimizer": ("optimizer", "adam"),
@@ -113,6 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--gamma", type=float, help="discount per decision [0.99]")
     h.add_argument("--gae-lambda", type=float, metavar="LAMBDA",
                    help="GAE(lambda) advantages instead of n-step returns [off]")
+    h.add_argument("--normalize-advantage", action="store_true", default=None,
+                   help="standardise each segment's advantages over its valid entries [off]")
     h.add_argument("--lr", type=float, help="learning rate of the shared optimiser [1e-3]")
     h.add_argument("--lr-schedule", choices=["constant", "linear"],
                    help="linear: anneal the learning rate to 0 over the budget [constant]")

@@ -30,6 +30,8 @@ class A3CConfig:
     ``gae_lambda`` replaces Algorithm 4's n-step returns by GAE(lambda) advantages within each
     segment (TorchRL's ``GAE`` estimator, still bootstrapped from ``V`` at the segment's end;
     lambda 1 gives Algorithm 4's advantages again); ``None`` (the default) is Algorithm 4.
+    ``normalize_advantage`` standardises each segment's advantages over its valid entries
+    (``A3CLoss``); off in Algorithm 4.
     ``target_return`` stops the run early once the mean return of the last ``return_window``
     training episodes reaches it ("solved").
 
@@ -49,6 +51,7 @@ class A3CConfig:
     n_steps: int = 5
     gamma: float = 0.99
     gae_lambda: float | None = None
+    normalize_advantage: bool = False
     lr: float = 1e-3
     lr_schedule: Literal["constant", "linear"] = "constant"
     optimizer: str = "adam"
@@ -86,6 +89,8 @@ class A3CConfig:
                                          and 0.0 <= self.gae_lambda <= 1.0),
              f"gae_lambda={self.gae_lambda!r}; expected a value in [0, 1] or None (n-step "
              "returns)")
+        need(isinstance(self.normalize_advantage, bool),
+             f"normalize_advantage={self.normalize_advantage!r}; expected true or false")
         need(self.lr > 0, f"lr={self.lr!r}; expected a positive learning rate")
         need(self.lr_schedule in LR_SCHEDULES,
              f"lr_schedule={self.lr_schedule!r}; expected one of {list(LR_SCHEDULES)}")

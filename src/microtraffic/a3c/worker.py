@@ -43,7 +43,8 @@ def make_loss(config: A3CConfig, actor: TensorDictModule, critic: TensorDictModu
               group: str) -> A3CLoss:
     loss = A3CLoss(actor, critic, entropy_coeff=config.entropy_coeff,
                    critic_coeff=config.critic_coeff, loss_critic_type=config.loss_critic_type,
-                   reduction=config.reduction, group=group or None)
+                   reduction=config.reduction, group=group or None,
+                   normalize_advantage=config.normalize_advantage)
     # n-step returns: with TD(1) the loss evaluates the critic on the segment's states and on
     # the next states it bootstraps from alone (A3CLoss._td1_returns); GAE on every next state
     if config.gae_lambda is None:

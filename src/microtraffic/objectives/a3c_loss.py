@@ -24,8 +24,11 @@ number of valid entries.
 What :class:`torchrl.objectives.A2CLoss` lacks and this class adds: TD(1) and a squared-error
 critic as defaults, a per-agent validity mask (an empty vehicle slot contributes nothing, not
 even to the denominator of the mean), team-level ``done``/``terminated`` flags broadcast to
-the agent dimension of a group (VMAS and similar envs emit one flag per environment), and a
-trunk common to actor and critic run once per segment. ``A2CLoss`` calls the actor and the
+the agent dimension of a group (VMAS and similar envs emit one flag per environment), a
+trunk common to actor and critic run once per segment, and advantages standardised over a
+segment's valid entries (``normalize_advantage``, as TorchRL's PPO losses offer and
+``A2CLoss`` does not; its ``advantage_norm`` divides by a running scale of the returns
+instead). ``A2CLoss`` calls the actor and the
 critic as whole networks, so a shared trunk (the paper's raster network) would run four times
 (values of the states and next states, the critic's loss, the actor's log-probabilities);
 TorchRL's remedy is to give the loss only the heads, as done here when actor and critic begin
@@ -120,6 +123,9 @@ class A3CLoss(A2CLoss):
             run it once per segment with gradients and once on the next states without, and
             give ``A2CLoss`` only the heads. The losses and gradients are the same; ``False``
             (or an ``advantage_norm``) runs the whole networks, as ``A2CLoss`` does.
+        normalize_advantage: standardise line 21's advantages over the segment's valid entries
+            (mean 0, standard deviation 1; masked entries count in neither), so that the
+            policy's step no longer scales with the reward's units. Off in Algorithm 4.
         **kwargs: forwarded to :class:`~torchrl.objectives.A2CLoss` (``separate_losses``,
             ``functional``, ``clip_value``, ``advantage_norm``, ...).
 
@@ -151,11 +157,15 @@ class A3CLoss(A2CLoss):
         group: str | None = None,
         mask_key: NestedKey | None = None,
         share_common: bool = True,
+        normalize_advantage: bool = False,
         **kwargs: Any,
     ) -> None:
         check_loss_options(entropy_coeff=entropy_coeff, critic_coeff=critic_coeff,
                            loss_critic_type=loss_critic_type, reduction=reduction)
         kwargs.setdefault("functional", False)
+        if normalize_advantage and kwargs.get("advantage_norm") is not None:
+            raise ValueError("normalize_advantage=True and an advantage_norm both rescale the "
+                             "advantage; expected one of them")
         # advantage_norm updates its statistics only where A2CLoss estimates the advantage
         # itself, so with it the whole networks run
         share_common = share_common and kwargs.get("advantage_norm") is None
@@ -180,6 +190,7 @@ class A3CLoss(A2CLoss):
         if mask_key is not None:
             self.loss_mask_key = mask_key
         self.common = common
+        self.normalize_advantage = bool(normalize_advantage)
 
     def _broadcast_done(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Copy team-level done flags to a group's per-agent keys when only the former exist."""
@@ -205,19 +216,39 @@ class A3CLoss(A2CLoss):
         given = keys.advantage in tensordict.keys(True)
         if not given and type(self.value_estimator) is TD1Estimator \
                 and not self.value_estimator.shifted:
-            return super().forward(self._td1_entries(tensordict))
+            return super().forward(self._standardised(self._td1_entries(tensordict)))
         if self.common is not None:
             self.common(tensordict)  # with gradients: both heads' losses reach it, one backward
             if not given:
                 with torch.no_grad():  # the next states' features, for V(s') in the targets
                     self.common(tensordict.get("next"))
-                # the advantage is a constant of the policy gradient (line 21): estimated on
-                # detached features (TorchRL's estimators keep the gradient of their inputs),
-                # or it would reach the trunk through them
-                estimated = self.value_estimator(tensordict.detach())
-                for key in (keys.advantage, keys.value_target, keys.value):
-                    tensordict.set(key, estimated.get(key))
-        return super().forward(tensordict)
+        if not given and (self.common is not None or self.normalize_advantage):
+            # the advantage is a constant of the policy gradient (line 21): estimated on
+            # detached features (TorchRL's estimators keep the gradient of their inputs), or it
+            # would reach the trunk through them
+            estimated = self.value_estimator(tensordict.detach())
+            for key in (keys.advantage, keys.value_target, keys.value):
+                tensordict.set(key, estimated.get(key))
+        return super().forward(self._standardised(tensordict))
+
+    def _standardised(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """With ``normalize_advantage``, the advantages standardised over the valid entries
+        (the loss's masks, as its reduction reads them); the input itself otherwise."""
+        key = self.tensor_keys.advantage
+        if not self.normalize_advantage or key not in tensordict.keys(True):
+            return tensordict
+        advantage = tensordict.get(key)
+        valid = torch.ones_like(advantage, dtype=torch.bool)
+        for mask_key in self._loss_mask_keys():
+            mask = tensordict.get(mask_key, None)
+            if mask is not None:
+                valid = valid & self._expand_loss_mask(mask, advantage)
+        counted = advantage[valid]
+        if counted.numel() < 2:  # no spread to divide by: centre what there is
+            tensordict.set(key, advantage - counted.mean() if counted.numel() else advantage)
+            return tensordict
+        tensordict.set(key, (advantage - counted.mean()) / (counted.std() + 1e-8))
+        return tensordict
 
     def _td1_returns(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Lines 18-20: the n-step returns ``R``, with the critic evaluated on the only next
