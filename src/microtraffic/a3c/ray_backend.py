@@ -427,6 +427,7 @@ class RayBackend:
             with contextlib.suppress(Exception):
                 self.nodes.setdefault(rank, ray.get(ref, timeout=0))
         try:
+            self.counters()  # a restart after the watch loop's last poll is still reported
             with self.snapshot():
                 pass
         except RuntimeError as err:
