@@ -234,9 +234,9 @@ class A3CLoss(A2CLoss):
     def _standardised(self, tensordict: TensorDictBase) -> TensorDictBase:
         """With ``normalize_advantage``, the advantages standardised over the valid entries
         (the loss's masks, as its reduction reads them); the input itself otherwise."""
-        key = self.tensor_keys.advantage
-        if not self.normalize_advantage or key not in tensordict.keys(True):
+        if not self.normalize_advantage:
             return tensordict
+        key = self.tensor_keys.advantage
         advantage = tensordict.get(key)
         valid = torch.ones_like(advantage, dtype=torch.bool)
         for mask_key in self._loss_mask_keys():
@@ -244,10 +244,8 @@ class A3CLoss(A2CLoss):
             if mask is not None:
                 valid = valid & self._expand_loss_mask(mask, advantage)
         counted = advantage[valid]
-        if counted.numel() < 2:  # no spread to divide by: centre what there is
-            tensordict.set(key, advantage - counted.mean() if counted.numel() else advantage)
-            return tensordict
-        tensordict.set(key, (advantage - counted.mean()) / (counted.std() + 1e-8))
+        if counted.numel() > 1:  # as TorchRL's PPO losses: no spread to divide by otherwise
+            tensordict.set(key, (advantage - counted.mean()) / (counted.std() + 1e-8))
         return tensordict
 
     def _td1_returns(self, tensordict: TensorDictBase) -> torch.Tensor:
