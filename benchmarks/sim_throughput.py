@@ -283,6 +283,33 @@ speed-up                       0.85x / 1.01x    2.52x / 2.56x    3.09x / 3.01x
 noise (1, 64, 1024, 4096 envs, two pairs: 0.97-1.04x), but its 64-lane training loop ran a
 few percent slower with huge pages on (``--loop-only`` rows, four runs each in turns:
 6,104-7,179 against 7,062-7,676 lane-steps/s), so only raster envs turn them on.
+
+What a raster env costs its process once, and what each roundabout adds. Dividing the peak
+over the import by the batch (the rows above) charges every roundabout a share of costs paid
+once whatever the batch: a one-roundabout raster env's process peaked 117-128 MB over the
+bare import (libtorch's code paged in, thread pools, the layout's static layers and their
+build), a third of a 64-roundabout batch's peak. ``--raster-memory`` now also prints the peak
+per roundabout past the first, ``(peak(N) - peak(1)) / (N - 1)`` in fresh processes (one
+roundabout's peak: 488.4-489.6 MB over five processes, so the subtraction is steady where
+the import's RSS is not). The static layers' build also rendered every route's world layers
+in float32 at once (``[R, 3, H, W]``, 29.6 MB for the built-in roundabout's six routes, more
+for five arms); it now renders one route at a time, the table bit for bit the same. A
+one-roundabout env's peak over the import, three fresh processes each, before -> after:
+146.1-146.6 -> 116.8-117.6 MB; 64 roundabouts 147.7-192.0 -> 142.8-154.9 MB. One
+``--raster-memory --threads 1`` run after it, idle machine, in observations of 395 kB
+(target 2.5):
+
+=====================================  ========  ========  ========
+num_envs                               64        256       1024
+=====================================  ========  ========  ========
+peak over a one-roundabout env's peak  1.28      1.89      2.19
+peak over the built env                1.88      2.22      2.37
+peak over the import                   5.89      3.04      2.48
+=====================================  ========  ========  ========
+
+So what each roundabout adds stays under 2.5 observations from 64 roundabouts up (the root's
+and the next step's, less what the allocator reuses at small batches), and the peak over the
+bare import meets 2.5 only at 1024 roundabouts, where the one-off 117 MB is spread thin.
 The table's raster rows now run in fresh processes too, started with the huge pages (one
 ``--quick --no-peers --threads 1`` run, idle machine): 2,521 / 47,078 / 56,702 agent-steps/s at
 1 / 64 / 256 roundabouts, the cost per agent falling as the batch grows.
@@ -564,8 +591,13 @@ def bench_raster_memory(sizes: tuple[int, ...], steps: int) -> None:
     env sets when it is built), side by side."""
     print("raster env step, fresh process per row, 8 cars per roundabout: agent-steps/s with "
           "THP_MEM_ALLOC_ENABLE=0 | =1 (what a raster env sets) | speed-up; peak memory per "
-          "env over the built env and over the import, in observations (target 2.5)")
+          "env over the built env, over the import, and over a one-roundabout env's peak "
+          "(each env past the first), in observations (target 2.5)")
     peaks: dict[int, float] = {}
+    # what any raster env costs a process once (libtorch's code paged in, thread pools, the
+    # layout's static layers and their build): a one-roundabout env's peak, subtracted below
+    one = _in_fresh_process("--probe-raster-memory", "1", str(steps),
+                            env={"THP_MEM_ALLOC_ENABLE": "1"})["peak"]
     for n in sizes:
         got = {}
         n_steps = max(steps, steps * 256 // n)  # at least a second of stepping per row
@@ -577,8 +609,9 @@ def bench_raster_memory(sizes: tuple[int, ...], steps: int) -> None:
         print(f"  num_envs={n:5d}: {got['0']['rate']:9,.0f} | {on['rate']:9,.0f} | "
               f"{on['rate'] / got['0']['rate']:5.2f}x; {on['over_built'] / 1e3:6.0f} kB = "
               f"{on['over_built'] / on['obs']:.2f} obs over the built env, "
-              f"{on['over_import'] / on['obs']:.2f} over the import "
-              f"(one observation {on['obs'] / 1e3:.0f} kB)")
+              f"{on['over_import'] / on['obs']:.2f} over the import, "
+              f"{(on['peak'] - one) / (n - 1) / on['obs']:.2f} over a one-roundabout env's "
+              f"peak (one observation {on['obs'] / 1e3:.0f} kB)")
     if len(sizes) > 1:
         lo, hi = sizes[0], sizes[-1]
         slope = (peaks[hi] - peaks[lo]) / (hi - lo)

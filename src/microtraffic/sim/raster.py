@@ -110,9 +110,6 @@ class Rasterizer:
             normal = torch.stack([-d[1], d[0]])
             t = torch.linspace(-half, half, 16)[:, None]
             stamp(stop[r], p + t * normal, STOP_LINE_HALF_WIDTH, lo, wres)
-        world_layers = torch.stack(
-            [nav.expand(R, Hg, Wg), path, stop], 1
-        ).float()  # [R, 3, Hg, Wg]
         # ego poses every `step` metres (vehicle centre) along each route
         Q = int(math.ceil(float(lengths.max()) / self.step)) + 1
         q = torch.arange(Q, dtype=torch.float32) * self.step
@@ -132,7 +129,9 @@ class Rasterizer:
             gxn = (wx - lo[0]) / (wres * (Wg - 1)) * 2 - 1
             gyn = (wy - lo[1]) / (wres * (Hg - 1)) * 2 - 1
             grid = torch.stack([gxn, gyn], -1)
-            layers = world_layers[r : r + 1].expand(Q, -1, -1, -1)
+            # one route's world layers at a time: all routes' in float32 at once were the
+            # build's peak (tens of MB, whatever the number of envs)
+            layers = torch.stack([nav, path[r], stop[r]]).float()[None].expand(Q, -1, -1, -1)
             crop = F.grid_sample(layers, grid, mode="nearest", align_corners=True)
             out[r] = (crop > 0.5).to(torch.uint8).reshape(Q, 3, -1)
         return out
