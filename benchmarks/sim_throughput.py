@@ -293,7 +293,10 @@ per roundabout past the first, ``(peak(N) - peak(1)) / (N - 1)`` in fresh proces
 roundabout's peak: 488.4-489.6 MB over five processes, so the subtraction is steady where
 the import's RSS is not). The static layers' build also rendered every route's world layers
 in float32 at once (``[R, 3, H, W]``, 29.6 MB for the built-in roundabout's six routes, more
-for five arms); it now renders one route at a time, the table bit for bit the same. A
+for five arms); it now renders one route at a time, the table bit for bit the same, and a
+pool of drawn layouts writes each layout's rows straight into the one table, where it held
+the table three times over (the recipe's 16 drawn layouts at 16 lanes: a build peak of 3.5
+GB over the import before, 1.54 GB after, the table itself 1.16 GB). A
 one-roundabout env's peak over the import, three fresh processes each, before -> after:
 146.1-146.6 -> 116.8-117.6 MB; 64 roundabouts 147.7-192.0 -> 142.8-154.9 MB. One
 ``--raster-memory --threads 1`` run after it, idle machine, in observations of 395 kB

@@ -102,6 +102,31 @@ def test_a_drawn_env_runs_with_rasters_and_pictures():
     assert (a != b).any()  # two different roundabouts
 
 
+def test_a_drawn_raster_table_holds_each_layout_s_own_layers_at_its_route_offsets():
+    env = make_roundabout(num_envs=2, draw={"arms": [3, 5], "arm_length": [30.0, 60.0]},
+                          layouts=2, obs_mode="raster", raster_size=16, seed=3)
+    raster = env.raster
+    parts = env.world.net.parts
+    HW = raster.size * raster.size
+    table = raster.static[:-1].view(-1, raster.Q, 3, HW)
+    assert raster.static[-1].sum() == 0  # the blank row of empty slots
+    first = 0
+    own_positions = []
+    for part in parts:
+        own = raster._positions(part)
+        own_positions.append(own)
+        alone = torch.zeros(part.num_routes, own, 3, HW, dtype=torch.uint8)
+        raster._precompute(part, alone)
+        rows = table[first:first + part.num_routes]
+        assert torch.equal(rows[:, :own], alone)
+        # past a route's own positions the table repeats its last one
+        assert torch.equal(rows[:, own:], alone[:, -1:].expand(-1, raster.Q - own, -1, -1))
+        assert alone[:, :, 0].sum() > 0  # navigable space shows
+        first += part.num_routes
+    assert first * raster.Q + 1 == raster.static.shape[0]
+    assert min(own_positions) < raster.Q  # the padding was exercised
+
+
 def test_layout_pools_are_seeded():
     a = make_roundabout(draw=True, layouts=3, seed=1)
     b = make_roundabout(draw=True, layouts=3, seed=1)

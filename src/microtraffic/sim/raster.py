@@ -55,14 +55,20 @@ class Rasterizer:
         self.res = self.extent / self.size
         self.dtype = torch.uint8  # 0/1 layers: a quarter of float32's memory and traffic
         self.shape = (3 + self.frames, self.size, self.size)
-        # [R, Q, 3, H * W] uint8 0/1; a union's layouts each on their own (they share the plane)
-        blocks = [self._precompute(n) for n in (world.net.parts or [world.net])]
-        self.Q = max(b.shape[1] for b in blocks)
-        static = torch.cat([torch.cat([b, b[:, -1:].expand(-1, self.Q - b.shape[1], -1, -1)], 1)
-                            for b in blocks])
-        # flat rows, plus one blank row for empty slots
-        flat = static.reshape(-1, 3, self.size * self.size)
-        self.static = torch.cat([flat, torch.zeros_like(flat[:1])]).to(world.device)
+        # rows [R * Q + 1, 3, H * W] uint8 0/1: route r at arc position q is row r * Q + q, and
+        # the last row is blank (empty slots). A union's layouts each on their own (they share
+        # the plane), written straight into the one table: built per layout and concatenated,
+        # the table was held three times over at its build's peak (3.6 GB for 16 drawn layouts)
+        nets = world.net.parts or [world.net]
+        self.Q = max(self._positions(n) for n in nets)
+        routes = sum(n.num_routes for n in nets)
+        static = torch.zeros(routes * self.Q + 1, 3, self.size * self.size, dtype=torch.uint8)
+        table = static[:-1].view(routes, self.Q, 3, -1)
+        first = 0
+        for n in nets:
+            self._precompute(n, table[first:first + n.num_routes])
+            first += n.num_routes
+        self.static = static.to(world.device)
         E, N = world.E, world.N
         self.history = torch.zeros(self.frames, E, N, 3, device=world.device)
         self.history_alive = torch.zeros(self.frames, E, N, dtype=torch.bool, device=world.device)
@@ -81,7 +87,13 @@ class Rasterizer:
         self._half_diag = half_diag
 
     # ------------------------------------------------------------------ static layers
-    def _precompute(self, net: Network) -> Tensor:
+    def _positions(self, net: Network) -> int:
+        """Arc positions precomputed per route: every ``step`` metres of the longest route."""
+        return int(math.ceil(float(net.length.max()) / self.step)) + 1
+
+    def _precompute(self, net: Network, out: Tensor) -> None:
+        """Write ``net``'s static layers into ``out`` (``[R, Q, 3, H * W]``, ``Q`` at least its
+        own positions; the positions past a route's own repeat its last)."""
         cpu_pts = net.points.cpu()
         R = net.num_routes
         wres = self.res / 2
@@ -111,12 +123,11 @@ class Rasterizer:
             t = torch.linspace(-half, half, 16)[:, None]
             stamp(stop[r], p + t * normal, STOP_LINE_HALF_WIDTH, lo, wres)
         # ego poses every `step` metres (vehicle centre) along each route
-        Q = int(math.ceil(float(lengths.max()) / self.step)) + 1
+        Q = self._positions(net)
         q = torch.arange(Q, dtype=torch.float32) * self.step
         idx = (q / net.ds).round().long().clamp(0, cpu_pts.shape[1] - 1)
         centre = cpu_pts[:, idx]  # [R, Q, 2]
         heading = net.heading.cpu()[:, idx]  # [R, Q]
-        out = torch.zeros(R, Q, 3, self.size * self.size, dtype=torch.uint8)
         # pixel centres in the ego frame: x right, y forward
         c = (torch.arange(self.size, dtype=torch.float32) + 0.5 - self.size / 2) * self.res
         fwd = -c  # row 0 is ahead
@@ -133,8 +144,8 @@ class Rasterizer:
             # build's peak (tens of MB, whatever the number of envs)
             layers = torch.stack([nav, path[r], stop[r]]).float()[None].expand(Q, -1, -1, -1)
             crop = F.grid_sample(layers, grid, mode="nearest", align_corners=True)
-            out[r] = (crop > 0.5).to(torch.uint8).reshape(Q, 3, -1)
-        return out
+            out[r, :Q] = (crop > 0.5).reshape(Q, 3, -1)
+        out[:, Q:] = out[:, Q - 1 : Q]
 
     # ------------------------------------------------------------------ per step
     def _current(self) -> tuple[Tensor, Tensor]:
