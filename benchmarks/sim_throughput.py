@@ -290,29 +290,32 @@ once whatever the batch: a one-roundabout raster env's process peaked 117-128 MB
 bare import (libtorch's code paged in, thread pools, the layout's static layers and their
 build), a third of a 64-roundabout batch's peak. ``--raster-memory`` now also prints the peak
 per roundabout past the first, ``(peak(N) - peak(1)) / (N - 1)`` in fresh processes (one
-roundabout's peak: 488.4-489.6 MB over five processes, so the subtraction is steady where
-the import's RSS is not). The static layers' build also rendered every route's world layers
+roundabout's peak: 488.4-489.3 MB in four processes of five, 499.6 in the fifth, where the
+import's RSS moved by tens of MB; a warm-up in the same process instead, a one-roundabout env
+built, stepped and dropped before the peak is reset, spread 1.7-4.2 observations over five
+runs at 64 roundabouts). The static layers' build also rendered every route's world layers
 in float32 at once (``[R, 3, H, W]``, 29.6 MB for the built-in roundabout's six routes, more
 for five arms); it now renders one route at a time, the table bit for bit the same, and a
 pool of drawn layouts writes each layout's rows straight into the one table, where it held
 the table three times over (the recipe's 16 drawn layouts at 16 lanes: a build peak of 3.5
 GB over the import before, 1.54 GB after, the table itself 1.16 GB). A
 one-roundabout env's peak over the import, three fresh processes each, before -> after:
-146.1-146.6 -> 116.8-117.6 MB; 64 roundabouts 147.7-192.0 -> 142.8-154.9 MB. One
-``--raster-memory --threads 1`` run after it, idle machine, in observations of 395 kB
+146.1-146.6 -> 116.8-117.6 MB; 64 roundabouts 147.7-192.0 -> 142.8-154.9 MB. Two
+``--raster-memory --threads 1`` runs after it, idle machine, in observations of 395 kB
 (target 2.5):
 
-=====================================  ========  ========  ========
-num_envs                               64        256       1024
-=====================================  ========  ========  ========
-peak over a one-roundabout env's peak  1.28      1.89      2.19
-peak over the built env                1.88      2.22      2.37
-peak over the import                   5.89      3.04      2.48
-=====================================  ========  ========  ========
+=====================================  =========  =========  =========
+num_envs                               64         256        1024
+=====================================  =========  =========  =========
+peak over a one-roundabout env's peak  1.28/0.66  1.89/1.68  2.19/2.21
+peak over the built env                1.88/3.89  2.22/2.48  2.37/2.31
+peak over the import                   5.89/5.63  3.04/2.92  2.48/2.52
+=====================================  =========  =========  =========
 
 So what each roundabout adds stays under 2.5 observations from 64 roundabouts up (the root's
 and the next step's, less what the allocator reuses at small batches), and the peak over the
-bare import meets 2.5 only at 1024 roundabouts, where the one-off 117 MB is spread thin.
+bare import comes near 2.5 only at 1024 roundabouts (2.48 and 2.52), where the one-off 117 MB
+is spread thin.
 The table's raster rows now run in fresh processes too, started with the huge pages (one
 ``--quick --no-peers --threads 1`` run, idle machine): 2,521 / 47,078 / 56,702 agent-steps/s at
 1 / 64 / 256 roundabouts, the cost per agent falling as the batch grows.
