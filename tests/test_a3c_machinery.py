@@ -186,6 +186,9 @@ def test_checkpoint_with_pickled_objects_is_refused(tmp_path):
     ({"total_frames": None, "max_seconds": None}, "no budget"),
     ({"gae_lambda": 1.5}, r"gae_lambda=1.5; expected a value in \[0, 1\] or None"),
     ({"normalize_advantage": "yes"}, "normalize_advantage='yes'; expected true or false"),
+    ({"entropy_coeff_end": -0.1}, r"entropy_coeff_end=-0.1; expected a weight >= 0 or None"),
+    ({"entropy_coeff": 0.0, "entropy_coeff_end": 0.01},
+     r"entropy_coeff=0.0 turns it off; expected entropy_coeff > 0"),
 ])
 def test_bad_config_fails_before_any_process(kw, pattern):
     with pytest.raises(ValueError, match=pattern):
@@ -203,6 +206,59 @@ def test_linear_lr_schedule_anneals_to_zero_over_the_nearer_budget():
     both = A3CConfig(lr=1e-3, lr_schedule="linear", total_frames=1_000, max_seconds=100.0)
     assert both.lr_at(100, 60.0) == pytest.approx(0.4e-3)  # the clock is nearer its end
     assert both.lr_at(800, 10.0) == pytest.approx(0.2e-3)  # the frames are
+
+
+def test_an_entropy_schedule_runs_a_straight_line_over_the_nearer_budget():
+    constant = A3CConfig(entropy_coeff=0.1, total_frames=1_000)
+    assert constant.entropy_coeff_at(900, 1e6) == 0.1
+    frames = A3CConfig(entropy_coeff=0.1, entropy_coeff_end=0.01, total_frames=1_000)
+    assert frames.entropy_coeff_at(0, 1e6) == pytest.approx(0.1)  # no time budget: frames only
+    assert frames.entropy_coeff_at(500, 0.0) == pytest.approx(0.055)
+    assert frames.entropy_coeff_at(2_000, 0.0) == pytest.approx(0.01)  # held past the budget
+    both = A3CConfig(entropy_coeff=0.01, entropy_coeff_end=0.05, total_frames=1_000,
+                     max_seconds=100.0)
+    assert both.entropy_coeff_at(100, 75.0) == pytest.approx(0.04)  # rising works too
+
+
+class _RecordingLink:
+    """A worker's link to nothing: counts frames, records each push's entropy weight."""
+
+    def __init__(self, total_frames: int) -> None:
+        self.frames, self.total, self.pushed = 0, total_frames, []
+
+    def attach(self, learners):
+        pass
+
+    def pull(self, learner):
+        pass
+
+    def push(self, ready, lr):
+        self.pushed.append((self.frames, float(ready[0].loss.entropy_coeff)))
+
+    def count_frames(self, n):
+        self.frames += n
+        return self.frames
+
+    def send(self, message):
+        pass
+
+    def stopping(self):
+        return False
+
+
+@pytest.mark.usefixtures("one_thread")  # the worker sets one thread for its process
+def test_a_worker_anneals_its_losses_entropy_weight_segment_by_segment():
+    from microtraffic.a3c.worker import run_segments
+
+    config = _config(num_workers=1, n_steps=5, total_frames=400, entropy_coeff=0.2,
+                     entropy_coeff_end=0.0)
+    link = _RecordingLink(400)
+    run_segments(0, cartpole, mlp_actor_critic, config, link)
+    assert len(link.pushed) >= 5
+    lanes = cartpole().batch_size.numel()
+    for frames, coeff in link.pushed:  # each segment's weight is set from the frames before it
+        assert coeff == pytest.approx(0.2 * (1 - (frames - 5 * lanes) / 400))
+    assert link.pushed[0][1] == pytest.approx(0.2) and link.pushed[-1][1] < 0.05
 
 
 def test_a_push_steps_the_global_nets_at_the_rate_it_is_given():

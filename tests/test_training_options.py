@@ -283,3 +283,11 @@ def test_normalize_advantage_reaches_the_loss_of_a_traffic_segment_and_the_run(t
     assert main(["train", "gym", "id=CartPole-v1", "num_envs=4", "--workers", "1", "--frames",
                  "200", "--normalize-advantage", "--out", str(tmp_path), "--no-progress"]) == 0
     assert load_checkpoint(tmp_path / "checkpoint.pt")["config"]["normalize_advantage"] is True
+
+
+def test_the_entropy_schedule_s_flag_reaches_the_run_and_its_checkpoint(tmp_path):
+    assert main(["train", "gym", "id=CartPole-v1", "num_envs=4", "--workers", "1", "--frames",
+                 "200", "--entropy-coeff", "0.05", "--entropy-coeff-end", "0.001", "--out",
+                 str(tmp_path), "--no-progress"]) == 0
+    config = load_checkpoint(tmp_path / "checkpoint.pt")["config"]
+    assert (config["entropy_coeff"], config["entropy_coeff_end"]) == (0.05, 0.001)

@@ -71,6 +71,7 @@ HYPER: dict[str, tuple[str, Any]] = {
     "optimizer": ("optimizer", "adam"),
     "max_grad_norm": ("max_grad_norm", 0.5),
     "entropy_coeff": ("entropy_coeff", 0.01),
+    "entropy_coeff_end": ("entropy_coeff_end", None),
     "critic_coeff": ("critic_coeff", 0.5),
     "reduction": ("reduction", "mean"),
     "update": ("update", "n_steps"),
@@ -124,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--max-grad-norm", type=float,
                    help="clip each push's gradient to this norm [0.5]")
     h.add_argument("--entropy-coeff", type=float, help="weight of the entropy bonus [0.01]")
+    h.add_argument("--entropy-coeff-end", type=float, metavar="WEIGHT",
+                   help="anneal the entropy weight linearly to this over the budget [constant]")
     h.add_argument("--critic-coeff", type=float, help="weight of the critic loss [0.5]")
     h.add_argument("--reduction", choices=("mean", "sum"),
                    help="a segment's losses averaged, or summed as Algorithm 4 does [mean]")

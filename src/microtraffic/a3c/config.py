@@ -27,6 +27,9 @@ class A3CConfig:
     The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
     ``lr_schedule="linear"`` anneals the learning rate from ``lr`` to 0 over the budget, as the
     A3C paper does (:meth:`lr_at`); ``"constant"`` keeps ``lr``.
+    ``entropy_coeff_end`` anneals the entropy bonus's weight linearly from ``entropy_coeff``
+    to it over the same budget (:meth:`entropy_coeff_at`): explore widely early, sharpen the
+    policy late; ``None`` (the default) keeps ``entropy_coeff``.
     ``gae_lambda`` replaces Algorithm 4's n-step returns by GAE(lambda) advantages within each
     segment (TorchRL's ``GAE`` estimator, still bootstrapped from ``V`` at the segment's end;
     lambda 1 gives Algorithm 4's advantages again); ``None`` (the default) is Algorithm 4.
@@ -58,6 +61,7 @@ class A3CConfig:
     optimizer_kwargs: dict[str, Any] = field(default_factory=dict)
     max_grad_norm: float | None = 0.5
     entropy_coeff: float = ENTROPY_COEFF
+    entropy_coeff_end: float | None = None
     critic_coeff: float = CRITIC_COEFF
     loss_critic_type: str = "l2"
     reduction: str = "mean"
@@ -100,6 +104,13 @@ class A3CConfig:
              f"max_grad_norm={self.max_grad_norm!r}; expected a positive number or None")
         check_loss_options(entropy_coeff=self.entropy_coeff, critic_coeff=self.critic_coeff,
                            loss_critic_type=self.loss_critic_type, reduction=self.reduction)
+        need(self.entropy_coeff_end is None or (not isinstance(self.entropy_coeff_end, bool)
+                                                and self.entropy_coeff_end >= 0),
+             f"entropy_coeff_end={self.entropy_coeff_end!r}; expected a weight >= 0 or None "
+             "(constant)")
+        need(self.entropy_coeff_end is None or self.entropy_coeff > 0,
+             f"entropy_coeff_end={self.entropy_coeff_end!r} anneals the entropy bonus, but "
+             f"entropy_coeff={self.entropy_coeff!r} turns it off; expected entropy_coeff > 0")
         need(self.update in UPDATE_MODES,
              f"update={self.update!r}; expected one of {list(UPDATE_MODES)}")
         need(self.total_frames is not None or self.max_seconds is not None,
@@ -121,19 +132,31 @@ class A3CConfig:
              f"ray_address={self.ray_address!r} needs backend='ray'")
         return self
 
-    def lr_at(self, frames: int, seconds: float) -> float:
-        """The learning rate once the run has counted ``frames`` (its total, a resumed run's
-        included) and run for ``seconds``: ``lr``, or with ``lr_schedule="linear"`` ``lr``
-        times the share of the budget left, whichever of the frame and time budgets is the
-        nearer to its end."""
-        if self.lr_schedule == "constant":
-            return self.lr
+    def budget_spent(self, frames: int, seconds: float) -> float:
+        """The share of the budget spent once the run has counted ``frames`` (its total, a
+        resumed run's included) and run for ``seconds``: whichever of the frame and time
+        budgets is the nearer to its end, at most 1."""
         spent = 0.0
         if self.total_frames is not None:
             spent = max(spent, frames / self.total_frames)
         if self.max_seconds is not None:
             spent = max(spent, seconds / self.max_seconds)
-        return self.lr * max(0.0, 1.0 - spent)
+        return min(1.0, spent)
+
+    def lr_at(self, frames: int, seconds: float) -> float:
+        """The learning rate at that point of the budget (:meth:`budget_spent`): ``lr``, or
+        with ``lr_schedule="linear"`` ``lr`` times the share of the budget left."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        return self.lr * (1.0 - self.budget_spent(frames, seconds))
+
+    def entropy_coeff_at(self, frames: int, seconds: float) -> float:
+        """The entropy bonus's weight at that point of the budget: ``entropy_coeff``, or
+        with ``entropy_coeff_end`` the straight line between the two."""
+        if self.entropy_coeff_end is None:
+            return self.entropy_coeff
+        spent = self.budget_spent(frames, seconds)
+        return self.entropy_coeff + (self.entropy_coeff_end - self.entropy_coeff) * spent
 
     @classmethod
     def paper(cls, **overrides: Any) -> A3CConfig:

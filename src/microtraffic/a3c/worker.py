@@ -145,8 +145,12 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
         link.attach(learners)
         for learner in learners.values():
             link.pull(learner)  # lines 7-8: start from the global weights
-        started = time.monotonic()  # the clock of a time budget's learning-rate schedule
+        started = time.monotonic()  # the clock of a time budget's schedules
+        frames = link.count_frames(0)  # a resumed run's total: where its schedules stand
         for segment in collector:  # lines 13-17: n steps on every lane, with the local policy
+            if config.entropy_coeff_end is not None:
+                _set_entropy_coeff(learners, config.entropy_coeff_at(
+                    frames, time.monotonic() - started))
             for key, learner in learners.items():
                 losses = learner.accumulate(segment)  # lines 18-23
                 tally.add_losses({f"{key}/{k}" if key else k: v for k, v in losses.items()})
@@ -169,6 +173,13 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
 def _learners(env: EnvBase, nets_factory: NetsFactory, config: A3CConfig) -> dict[str, _Learner]:
     return {key: _Learner(key, ActorCritic(actor, critic), make_loss(config, actor, critic, key))
             for key, (actor, critic) in as_learner_nets(nets_factory(env)).items()}
+
+
+def _set_entropy_coeff(learners: dict[str, _Learner], coeff: float) -> None:
+    """The annealed entropy weight of this segment's losses (TorchRL's losses update a
+    schedulable coefficient's buffer in place on assignment)."""
+    for learner in learners.values():
+        learner.loss.entropy_coeff = coeff
 
 
 def _push(learners: dict[str, _Learner], config: A3CConfig, link: GlobalLink,
