@@ -223,8 +223,8 @@ def test_an_entropy_schedule_runs_a_straight_line_over_the_nearer_budget():
 class _RecordingLink:
     """A worker's link to nothing: counts frames, records each push's entropy weight."""
 
-    def __init__(self, total_frames: int) -> None:
-        self.frames, self.total, self.pushed = 0, total_frames, []
+    def __init__(self) -> None:
+        self.frames, self.pushed = 0, []
 
     def attach(self, learners):
         pass
@@ -252,7 +252,7 @@ def test_a_worker_anneals_its_losses_entropy_weight_segment_by_segment():
 
     config = _config(num_workers=1, n_steps=5, total_frames=400, entropy_coeff=0.2,
                      entropy_coeff_end=0.0)
-    link = _RecordingLink(400)
+    link = _RecordingLink()
     run_segments(0, cartpole, mlp_actor_critic, config, link)
     assert len(link.pushed) >= 5
     lanes = cartpole().batch_size.numel()
