@@ -261,6 +261,25 @@ def test_a_worker_anneals_its_losses_entropy_weight_segment_by_segment():
     assert link.pushed[0][1] == pytest.approx(0.2) and link.pushed[-1][1] < 0.05
 
 
+@pytest.mark.usefixtures("one_thread")
+def test_a_worker_tells_its_env_the_budget_spent_before_every_segment():
+    from microtraffic.a3c.worker import run_segments
+
+    link, told = _RecordingLink(), []
+
+    def env_with_a_curriculum():
+        env = cartpole()
+        env.set_training_progress = lambda spent: told.append((link.frames, spent))
+        return env
+
+    config = _config(num_workers=1, n_steps=5, total_frames=400)
+    run_segments(0, env_with_a_curriculum, mlp_actor_critic, config, link)
+    assert told[0] == (0, 0.0) and len(told) >= 5
+    assert [spent for _, spent in told] == [frames / 400 for frames, _ in told]
+    lanes = cartpole().batch_size.numel()
+    assert all(b[0] - a[0] == 5 * lanes for a, b in zip(told, told[1:]))  # once per segment
+
+
 def test_a_push_steps_the_global_nets_at_the_rate_it_is_given():
     from types import SimpleNamespace
 

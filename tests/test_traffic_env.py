@@ -328,6 +328,10 @@ def test_world_horizon_truncates_the_root():
         (lambda: make_roundabout(num_envs=0), ValueError, "num_envs"),
         (lambda: make_roundabout(danger_time=0.0), ValueError, "danger_time must be > 0"),
         (lambda: make_roundabout(violation_brake=-1), ValueError, "violation_brake must be > 0"),
+        (lambda: make_roundabout(demand_curriculum=(1.5, 0.5)), ValueError,
+         r"demand_curriculum=\(1.5, 0.5\): expected a start scale in \[0, 1\]"),
+        (lambda: make_roundabout(demand_curriculum=(0.5, 0.0)), ValueError, r"in \(0, 1\]"),
+        (lambda: make_roundabout(demand_curriculum=0.5), ValueError, "two numbers, got 0.5"),
     ],
 )
 def test_bad_input_fails_with_a_clear_message(call, exc, match):
@@ -357,3 +361,32 @@ def test_world_rules_come_as_world_or_as_its_fields_not_both():
         make_roundabout(dtt=0.4)
     with pytest.raises(ValueError, match=r"pass world= or the world options \['dt'\]"):
         make_roundabout(world=WorldConfig(dt=0.4), dt=0.2)
+
+
+def _arrivals(env, steps=150):
+    td = env.reset()
+    for _ in range(steps):
+        td = env.rand_step(td)["next"]
+    return int(env.world.arrivals.sum())
+
+
+def test_a_demand_curriculum_scales_arrivals_along_the_training_budget():
+    def env():
+        return make_roundabout(num_envs=32, demand_curriculum=(0.25, 0.5), seed=0)
+
+    full = env()  # outside training the env runs at its full demand
+    assert full.world.demand_scale == 1.0
+    start = env()
+    start.set_training_progress(0.0)
+    assert start.world.demand_scale == 0.25
+    # Poisson arrivals over 32 roundabouts x 150 steps: about 800 at full demand
+    n_full, n_start = _arrivals(full), _arrivals(start)
+    assert n_full > 600 and 0.18 < n_start / n_full < 0.32
+    for spent, scale in ((0.25, 0.625), (0.5, 1.0), (0.9, 1.0), (-1.0, 0.25)):
+        start.set_training_progress(spent)
+        assert start.world.demand_scale == pytest.approx(scale)
+    plain = make_roundabout(num_envs=2, seed=0)  # no curriculum: progress changes nothing
+    plain.set_training_progress(0.0)
+    assert plain.world.demand_scale == 1.0
+    with pytest.raises(ValueError, match="demand scale must be a number >= 0, got -0.5"):
+        plain.world.set_demand_scale(-0.5)

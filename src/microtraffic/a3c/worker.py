@@ -147,6 +147,9 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
             link.pull(learner)  # lines 7-8: start from the global weights
         started = time.monotonic()  # the clock of a time budget's schedules
         frames = link.count_frames(0)  # a resumed run's total: where its schedules stand
+        tell_progress = _progress_hook(env)
+        if tell_progress is not None:
+            tell_progress(config.budget_spent(frames, 0.0))
         for segment in collector:  # lines 13-17: n steps on every lane, with the local policy
             if config.entropy_coeff_end is not None:
                 _set_entropy_coeff(learners, config.entropy_coeff_at(
@@ -157,6 +160,8 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
             for key, tracker in returns.items():
                 tally.add_returns(key, tracker.update(segment))
             frames = link.count_frames(segment.numel())
+            if tell_progress is not None:  # before the next segment is collected
+                tell_progress(config.budget_spent(frames, time.monotonic() - started))
             # lines 24-25 (every segment; Delayed A3C: once every lane has ended an episode)
             if config.update == "n_steps" or lane_ends.all_ended(segment):
                 lr = config.lr_at(frames, time.monotonic() - started)
@@ -173,6 +178,14 @@ def _loop(rank: int, env_factory: EnvFactory, nets_factory: NetsFactory, config:
 def _learners(env: EnvBase, nets_factory: NetsFactory, config: A3CConfig) -> dict[str, _Learner]:
     return {key: _Learner(key, ActorCritic(actor, critic), make_loss(config, actor, critic, key))
             for key, (actor, critic) in as_learner_nets(nets_factory(env)).items()}
+
+
+def _progress_hook(env: EnvBase) -> Callable[[float], None] | None:
+    """The env's ``set_training_progress(spent)``, if it has one: a curriculum's hook (e.g.
+    ``TrafficEnv``'s ``demand_curriculum``), told the share of the budget spent before every
+    segment. TorchRL has no curriculum protocol; a ``TransformedEnv`` finds its base env's."""
+    hook = getattr(env, "set_training_progress", None)
+    return hook if callable(hook) else None
 
 
 def _set_entropy_coeff(learners: dict[str, _Learner], coeff: float) -> None:

@@ -61,6 +61,20 @@ def resolve_typology(name: str | Typology) -> Typology:
         ) from None
 
 
+def _demand_curriculum(arg: Sequence[float] | None) -> tuple[float, float] | None:
+    if arg is None:
+        return None
+    try:
+        start, until = (float(x) for x in arg)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise ValueError(f"demand_curriculum must be (start, until), two numbers, got "
+                         f"{arg!r}") from None
+    if not (0.0 <= start <= 1.0 and 0.0 < until <= 1.0):
+        raise ValueError(f"demand_curriculum=({start!r}, {until!r}): expected a start scale "
+                         "in [0, 1] and the share of the budget reaching full demand in (0, 1]")
+    return start, until
+
+
 def _counts(arg: Mapping[Any, int] | None, what: str) -> dict[Any, int]:
     if arg is None:
         return {}
@@ -92,6 +106,10 @@ class TrafficEnv(EnvBase):
     env and so send no updates (:mod:`microtraffic.envs.passive`). ``leader_braking`` adds one
     feature per vehicle, the braking it needs behind its leader
     (:func:`~microtraffic.sim.features.braking_to_leader`; features mode only).
+    ``demand_curriculum`` ``(start, until)`` is a curriculum over demand while training: the
+    arrival rates scaled by ``start`` at the beginning, rising linearly to the full demand once
+    the share ``until`` of the budget is spent (:meth:`set_training_progress`, called by every
+    A3C worker before each segment). Outside training the env runs at its full demand.
     """
 
     def __init__(
@@ -112,6 +130,7 @@ class TrafficEnv(EnvBase):
         max_steps: int | None = None,
         neighbours: int = 4,
         leader_braking: bool = False,
+        demand_curriculum: Sequence[float] | None = None,
         raster_size: int = 84,
         raster_extent: float = 50.0,
         raster_frames: int = 4,
@@ -133,6 +152,7 @@ class TrafficEnv(EnvBase):
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
             raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}")
+        self.demand_curriculum = _demand_curriculum(demand_curriculum)
         learners = _counts({"car": 8} if typologies is None else typologies, "typologies")
         if not learners:
             raise ValueError("typologies must name at least one learning typology")
@@ -280,6 +300,14 @@ class TrafficEnv(EnvBase):
         current vehicles (reset to the typology's cruise speed when a vehicle spawns)."""
         sl = self._slice(group)
         self.world.target_speed[:, sl] = speed.reshape(self.num_envs, -1).to(self.device)
+
+    def set_training_progress(self, spent: float) -> None:
+        """The share of the training budget spent (0-1), told by the A3C worker before every
+        segment; it moves the demand along ``demand_curriculum`` (without one: nothing)."""
+        if self.demand_curriculum is None:
+            return
+        start, until = self.demand_curriculum
+        self.world.set_demand_scale(start + (1.0 - start) * min(1.0, max(0.0, spent) / until))
 
     def _slice(self, group: str) -> slice:
         if group not in self.group_slices:

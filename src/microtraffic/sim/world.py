@@ -246,8 +246,8 @@ class World:
         self._own_entries = real[lay].to(self.device)  # [E, n_entries] False on padding
         self.entry_routes = table[entry_map[lay]].to(self.device)  # [E, n_entries, width]
         self.entry_counts = counts[entry_map[lay]].to(self.device)  # [E, n_entries]
-        p_arrival = (-torch.expm1(-rates * self.dt)).float()[entry_map[lay]].to(self.device)
-        self._p_arrival = torch.where(self._own_entries, p_arrival, 0.0)
+        self._entry_rates = rates[entry_map[lay]]  # [E, n_entries] vehicles/s, float64 on CPU
+        self.set_demand_scale(1.0)
         z = dict(device=self.device)
         self.active = torch.zeros(E, N, dtype=torch.bool, **z)
         self.ending = torch.zeros(E, N, dtype=torch.bool, **z)
@@ -375,6 +375,17 @@ class World:
         near = alive & (self.s - self.length < self.spawn_clear)
         entry = self.net.entry[self.route]  # [E, N]
         return (near[:, :, None] & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
+
+    def set_demand_scale(self, scale: float) -> None:
+        """Arrive at ``scale`` times every entry's rate from the next step on (1: the demand
+        the world was built with). Vehicles on the map and waiting lines are untouched, so a
+        curriculum may move demand while the world runs."""
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale >= 0:
+            raise ValueError(f"demand scale must be a number >= 0, got {scale!r}")
+        self.demand_scale = float(scale)
+        p_arrival = -torch.expm1(-self._entry_rates * self.demand_scale * self.dt)
+        p_arrival = p_arrival.float().to(self.device)
+        self._p_arrival = torch.where(self._own_entries, p_arrival, 0.0)
 
     def _arrive_and_admit(self, eligible: Tensor) -> Tensor:
         """New arrivals (Poisson per entry) join their entry's waiting line off the map; the
