@@ -10,6 +10,8 @@ layouts:
   with a layout seed no training worker used;
 * roundabouts outside that distribution: 6 arms, a 35 m ring, short 20 m arms on a 12 m ring.
 
+prints the learned drivers' crashes by type (rear-end, at a conflict or other; inside a junction
+or not: :mod:`microtraffic.eval.crashes`), since each type points at a different driving error,
 and checks the driver-quality issue's target for layouts outside the training draw:
 positive-ending >= 0.99 and crashes <= 0.5 % at every value (16 roundabouts x ``--steps``
 decisions per value).
@@ -87,6 +89,7 @@ def main() -> None:
           + "  ".join(f"a={a:<4} pos / crash" for a in AGGR))
     outside_ok = True
     worst = (1.0, 0.0)
+    kinds: list[str] = []  # the learned drivers' crashes by type, per layout set and value
     for kind, label, overrides in layout_sets(spec["kwargs"]):
         kw = {k: v for k, v in {**spec["kwargs"], **overrides}.items() if v is not None}
         sub = {**spec, "kwargs": kw}
@@ -99,14 +102,22 @@ def main() -> None:
                                   num_envs=args.num_envs, seed=args.seed, idm=True)
         for driver, results in rows.items():
             cells = []
-            for _, metrics in results:
+            for value, metrics in results:
                 m = next(iter(metrics.values()))
                 cells.append(f"{m.positive_ratio:.3f} / {100 * m.crash_ratio:4.1f} %")
+                if driver == "learned" and m.crashed:
+                    kinds.append(f"{label:<27} a={value:<4} {m.crashed:>4} crashed: "
+                                 f"{m.crashed_rear_end} rear-end, {m.crashed_at_conflict} at a "
+                                 f"conflict, {m.crashed_other} other; {m.crashed_in_junction} "
+                                 f"inside a junction")
                 if driver == "learned" and kind == "outside the draw":
                     worst = (min(worst[0], m.positive_ratio), max(worst[1], m.crash_ratio))
                     outside_ok &= m.positive_ratio >= 0.99 and m.crash_ratio <= 0.005
             print(f"{kind:<17} {label:<27} {driver:<8} " + "  ".join(f"{c:<19}" for c in cells),
                   flush=True)
+    if kinds:
+        print("\nthe learned drivers' crashes by type (microtraffic.eval.crashes):")
+        print("\n".join(f"  {line}" for line in kinds))
     print("\ntargets:")
     print(f"  [{'met' if outside_ok else 'MISSED'}] outside the training draw: positive-ending "
           f">= 0.99 and crashes <= 0.5 % at every value: worst positive {worst[0]:.3f}, worst "
