@@ -10,9 +10,9 @@ layouts:
   with a layout seed no training worker used;
 * roundabouts outside that distribution: 6 arms, a 35 m ring, short 20 m arms on a 12 m ring.
 
-prints the learned drivers' crashes by type (rear-end, at a conflict or other; inside a junction
-or not: :mod:`microtraffic.eval.crashes`), since each type points at a different driving error,
-and checks the driver-quality issue's target for layouts outside the training draw:
+It then prints the learned drivers' crashes by type (rear-end, at a conflict or other; inside a
+junction or not: :mod:`microtraffic.eval.crashes`), since each type points at a different
+driving error, and checks the driver-quality issue's target for layouts outside the training draw:
 positive-ending >= 0.99 and crashes <= 0.5 % at every value (16 roundabouts x ``--steps``
 decisions per value).
 
@@ -106,7 +106,7 @@ def main() -> None:
                 m = next(iter(metrics.values()))
                 cells.append(f"{m.positive_ratio:.3f} / {100 * m.crash_ratio:4.1f} %")
                 if driver == "learned" and m.crashed:
-                    kinds.append(f"{label:<27} a={value:<4} {m.crashed:>4} crashed: "
+                    kinds.append(f"{kind:<17} {label:<27} a={value:<4} {m.crashed:>4} crashed: "
                                  f"{m.crashed_rear_end} rear-end, {m.crashed_at_conflict} at a "
                                  f"conflict, {m.crashed_other} other; {m.crashed_in_junction} "
                                  f"inside a junction")
