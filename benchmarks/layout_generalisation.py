@@ -51,13 +51,14 @@ def layout_sets(kwargs: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]
     trained = kwargs.get("draw")
     base = {} if trained in (None, False, True) else dict(trained)
     draw = RoundaboutDraw.of(base)
-    fixed = {"draw": False, "arms": None, "radius": None, "arm_length": None}
+    # vehicles appear at their arm's start, whatever the training's spawn_ahead was
+    fixed = {"draw": False, "arms": None, "radius": None, "arm_length": None, "spawn_ahead": 0}
     sets = [("built-in", "3 arms, r 15 m, 40 m arms", {**fixed})]
     lo, hi = int(draw.arms[0]), int(draw.arms[1])
     for arms in range(lo, hi + 1):
         sets.append(("unseen draw", f"{arms} arms", {
             "draw": {**base, "arms": arms}, "layout_seed": LAYOUT_SEED,
-            "arms": None, "radius": None, "arm_length": None}))
+            "arms": None, "radius": None, "arm_length": None, "spawn_ahead": 0}))
     for label, layout in OUTSIDE.items():
         sets.append(("outside the draw", label, {**fixed, **layout}))
     return sets

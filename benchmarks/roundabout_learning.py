@@ -41,6 +41,8 @@ from microtraffic.eval.metrics import gap_share_below
 
 AGGR = [0.0, 0.25, 0.5, 0.75, 1.0]
 SPEEDS = [4.5, 5.5, 6.5, 7.5, 8.5]
+# the built-in roundabout, vehicles appearing at their arm's start (whatever the training drew)
+EVAL_ENV = ["--env", "draw=False", "--env", "spawn_ahead=0"]
 # the ladder's close entries: accepted gaps shorter than this (s)
 SHORT_GAP = 4.0
 
@@ -80,7 +82,7 @@ def main() -> None:
     report = args.out / "report"
     cli(["evaluate", str(checkpoint), "--steps", str(args.steps),
          "--num-envs", "16", "--seed", str(args.seed + 1), "--report", str(report),
-         "--env", "draw=False",
+         *EVAL_ENV,
          "--sweep", "aggressiveness=" + ",".join(map(str, AGGR)),
          "--sweep", "target_speed=" + ",".join(map(str, SPEEDS))])
 
@@ -145,7 +147,7 @@ def _pooled_gaps(args: argparse.Namespace, checkpoint: Path, first: list[dict]) 
     for k in range(2, args.eval_seeds + 1):
         report = args.out / f"report-eval{k}"
         cli(["evaluate", str(checkpoint), "--steps", str(args.steps), "--num-envs", "16",
-             "--seed", str(args.seed + k), "--report", str(report), "--env", "draw=False",
+             "--seed", str(args.seed + k), "--report", str(report), *EVAL_ENV,
              "--no-idm", "--no-gif", "--sweep", "aggressiveness=" + ",".join(map(str, AGGR))])
         rows = json.loads((report / "metrics.json").read_text())["sweeps"]["aggressiveness"]
         evaluations.append(rows["learned"])

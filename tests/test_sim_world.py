@@ -247,6 +247,41 @@ def test_no_spawn_into_an_occupied_entry(net):
     assert not (others & (entries == 0)).any()  # entry 0 stayed blocked
 
 
+def test_spawn_ahead_places_new_vehicles_part_way_down_a_clear_entry(net):
+    entry_len = min(lane.length for lane in net.lanes if lane.name in net.entry_lanes)
+    w = make_world(net, n=8, envs=16, seed=1, density=1.0, spawn_ahead=1000.0)
+    starts, spawned = [], w.reset()
+    for _ in range(150):
+        starts.append(w.s[spawned])
+        a = idm_accel(w.interaction, w.v, w.target_speed, w.length)
+        out = w.step(a)
+        assert not out.crashed.any()
+        spawned = out.is_init
+    starts = torch.cat(starts)
+    rear = starts - w.length[0]
+    assert rear.min() < 1.0 < 10.0 < rear.max()  # at the start and well down the lane
+    assert float(starts.max()) <= entry_len - 10.0  # room left to stop before the line
+    # at most 5 m ahead: the draw's bound, not the lane's
+    w = make_world(net, n=8, envs=8, seed=1, spawn_ahead=5.0)
+    spawned = w.reset()
+    s = w.s[spawned]
+    assert 0 < float((s - w.length[0]).max()) <= 5.1
+    with pytest.raises(ValueError, match="spawn_ahead"):
+        make_world(net, spawn_ahead=-1.0)
+
+
+def test_spawn_ahead_keeps_the_random_stream_of_a_world_without_it(net):
+    def trace(**kw):
+        w = make_world(net, envs=4, seed=5, density=0.4, **kw)
+        w.reset()
+        for _ in range(40):
+            w.step(idm_accel(w.interaction, w.v, w.target_speed, w.length))
+        return torch.where(w.active, w.s, -1.0)
+
+    assert torch.equal(trace(), trace(spawn_ahead=0.0))
+    assert not torch.equal(trace(), trace(spawn_ahead=20.0))
+
+
 def test_short_entry_lanes_use_the_route_map_for_spawn_clearance():
     from microtraffic.sim import RoadNetwork, line
 

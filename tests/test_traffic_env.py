@@ -348,6 +348,9 @@ def test_custom_action_set():
 def test_reward_thresholds_reach_the_world():
     env = make_roundabout(num_envs=1, danger_time=4.0, violation_brake=2.5)
     assert env.world.danger_time == 4.0 and env.world.violation_brake == 2.5
+    env = make_roundabout(num_envs=2, spawn_ahead=12.0, seed=0)
+    assert env.world.config.spawn_ahead == 12.0
+    assert float(env.world._ahead_room.max()) == 12.0  # the built-in 40 m arms have room
 
 
 def test_world_rules_come_as_world_or_as_its_fields_not_both():

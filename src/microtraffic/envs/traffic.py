@@ -97,7 +97,7 @@ class TrafficEnv(EnvBase):
     ``layout_of_env`` says (:func:`~microtraffic.sim.network.union`). The world's rules
     are ``world`` (a :class:`~microtraffic.sim.world.WorldConfig`), or its fields given as
     keyword arguments (``dt``, ``density``, ``max_vehicle_steps``, ``spawn_speed``,
-    ``danger_time``, ``violation_brake``: defined once, there); the
+    ``danger_time``, ``violation_brake``, ``spawn_ahead``: defined once, there); the
     reward is :mod:`microtraffic.envs.reward`'s, with ``reward_weights`` as the env-wide
     weights, overridden per vehicle by an input ``(group, "reward_weights", term)``.
     ``background`` slots are driven by IDM (``background_driver``), or, given

@@ -74,7 +74,11 @@ class WorldConfig:
     (:meth:`RoadNetwork.add_lane <microtraffic.sim.network.RoadNetwork.add_lane>`), else at
     ``DEFAULT_DENSITY``. ``max_vehicle_steps`` is a vehicle's time limit (steps);
     ``spawn_speed`` (m/s) its entry speed; ``danger_time`` (s) and ``violation_brake``
-    (m/s^2) set when the ``danger`` and ``yield_violation`` events fire.
+    (m/s^2) set when the ``danger`` and ``yield_violation`` events fire. ``spawn_ahead`` (m)
+    lets a new vehicle appear part-way down its entry lane, up to that far past the lane's
+    start (uniformly drawn), with room left to stop before the lane's end and nobody between
+    it and the start: a training situation with little time before the give-way line, as on
+    short arms, without drawing short arms (0: at the start, the default).
     """
 
     dt: float = 0.2
@@ -84,6 +88,7 @@ class WorldConfig:
     spawn_speed: float = 5.0
     danger_time: float = 2.0
     violation_brake: float = 3.0
+    spawn_ahead: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.dt > 0:
@@ -112,6 +117,10 @@ class WorldConfig:
                 f"violation_brake must be > 0 (m/s^2), got {self.violation_brake!r}")
         if not self.spawn_speed >= 0:
             raise ValueError(f"spawn_speed must be >= 0 (m/s), got {self.spawn_speed!r}")
+        if isinstance(self.spawn_ahead, bool) or not (
+                isinstance(self.spawn_ahead, (int, float)) and self.spawn_ahead >= 0):
+            raise ValueError(
+                f"spawn_ahead must be a number >= 0 (metres), got {self.spawn_ahead!r}")
         if isinstance(self.max_vehicle_steps, bool) or int(self.max_vehicle_steps) < 1:
             raise ValueError(
                 f"max_vehicle_steps must be >= 1, got {self.max_vehicle_steps!r}")
@@ -222,11 +231,9 @@ class World:
         width = max(len(x) for x in per_entry)
         table = torch.tensor([x + [x[0]] * (width - len(x)) for x in per_entry])
         counts = torch.tensor([len(x) for x in per_entry])
-        entry_len = min(
-            next(lane.length for lane in net.lanes if lane.name == name)
-            for name in net.entry_lanes
-        )
-        self._short_entries = entry_len < self.spawn_clear + 1.0
+        lane_len = [next(lane.length for lane in net.lanes if lane.name == name)
+                    for name in net.entry_lanes]
+        self._short_entries = min(lane_len) < self.spawn_clear + 1.0
         rates = torch.tensor(config.arrival_rates(net.entry_demand), dtype=torch.float64)
         self.arrival_rate = rates.float().to(self.device)  # vehicles/s per entry of the table
         E, N = self.E, self.N
@@ -247,6 +254,13 @@ class World:
         self.entry_routes = table[entry_map[lay]].to(self.device)  # [E, n_entries, width]
         self.entry_counts = counts[entry_map[lay]].to(self.device)  # [E, n_entries]
         self._entry_rates = rates[entry_map[lay]]  # [E, n_entries] vehicles/s, float64 on CPU
+        # how far down its entry lane a new vehicle may appear: spawn_ahead, but with room to
+        # stop before the lane's end from the spawn speed, and a gap (none on short entries)
+        stop_room = float(self.spawn_speed.max() ** 2 / (2 * SPAWN_BRAKE)) + 2 * SPAWN_GAP
+        room = (torch.tensor(lane_len, **f)[entry_map[lay].to(self.device)]
+                - float(self.length.max()) - SPAWN_OFFSET - stop_room)
+        room = room.clamp(0.0, float(config.spawn_ahead))
+        self._ahead_room = None if self._short_entries or not bool((room > 0).any()) else room
         self.set_demand_scale(1.0)
         z = dict(device=self.device)
         self.active = torch.zeros(E, N, dtype=torch.bool, **z)
@@ -350,14 +364,23 @@ class World:
         self.waiting = self.waiting.masked_fill(envs[:, None], 0)
         self.arrivals = self.arrivals.masked_fill(envs[:, None], 0)
         self.lost = self.lost.masked_fill(envs[:, None], 0)
-        request = envs[:, None] & self._own_entries & ~self._entry_blocked()
-        spawned = self._place(request, eligible=~self.active & m)
+        ahead = self._spawn_ahead()
+        request = envs[:, None] & self._own_entries & ~self._entry_blocked(ahead)
+        spawned = self._place(request, eligible=~self.active & m, ahead=ahead)
         self.interaction = self._interact()
         return spawned
 
-    def _entry_blocked(self) -> Tensor:
+    def _spawn_ahead(self) -> Tensor | None:
+        """``[E, n_entries]`` metres past its entry's start where the next vehicle would
+        appear (``spawn_ahead``); None at the start. Drawn only when asked for, so seeded runs
+        without it keep their random stream."""
+        if self._ahead_room is None:
+            return None
+        return self._rand(self.E, self.n_entries) * self._ahead_room
+
+    def _entry_blocked(self, ahead: Tensor | None = None) -> Tensor:
         """``[E, n_entries]``: an alive vehicle's rear is within ``spawn_clear`` of the entry's
-        start, so nobody can appear there."""
+        start (or of the spawn point ``ahead`` metres down it), so nobody can appear there."""
         E, ne = self.E, self.n_entries
         alive = self.active & ~self.ending
         if self._short_entries:
@@ -372,9 +395,13 @@ class World:
                 blocked |= ((on < self.spawn_clear) & alive[:, None, :]).any(-1)
             return blocked
         # an entry lane has no predecessor: only vehicles that started there are on it
-        near = alive & (self.s - self.length < self.spawn_clear)
         entry = self.net.entry[self.route]  # [E, N]
-        return (near[:, :, None] & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
+        if ahead is None:
+            near = alive & (self.s - self.length < self.spawn_clear)
+            return (near[:, :, None] & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
+        reach = self.spawn_clear + ahead[:, None, :]  # [E, 1, ne] from the entry's start
+        near = alive[:, :, None] & ((self.s - self.length)[:, :, None] < reach)  # [E, N, ne]
+        return (near & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
 
     def set_demand_scale(self, scale: float) -> None:
         """Arrive at ``scale`` times every entry's rate from the next step on (1: the demand
@@ -410,14 +437,16 @@ class World:
         head_time = torch.where(waits, head_time, torch.inf)
         rank = (head_time + 0.5 * self._rand(E, ne)).argsort(1).argsort(1)
         claim = (rank < eligible.sum(1, keepdim=True)) & waits
-        admit = claim & ~self._entry_blocked()
+        ahead = self._spawn_ahead()
+        admit = claim & ~self._entry_blocked(ahead)
         self.queue_head = torch.where(admit, (self.queue_head + 1) % W, self.queue_head)
         self.waiting = self.waiting - admit.long()
-        return self._place(admit, eligible)
+        return self._place(admit, eligible, ahead)
 
-    def _place(self, request: Tensor, eligible: Tensor) -> Tensor:
+    def _place(self, request: Tensor, eligible: Tensor, ahead: Tensor | None = None) -> Tensor:
         """One new vehicle at each requested entry ``[E, n_entries]`` (clear entries only), in
-        a random eligible slot, on a uniformly random route from that entry."""
+        a random eligible slot, on a uniformly random route from that entry, ``ahead`` metres
+        down it (default: at its start)."""
         E, N, ne = self.E, self.N, self.n_entries
         # drawn before the early return: the random stream is the same whether or not
         # anything is placed, so seeded runs do not depend on this shortcut
@@ -442,7 +471,12 @@ class World:
         route_new.scatter_(1, slot, routes)
         self.route = torch.where(spawned, route_new[:, :N], self.route)
         self.active = self.active | spawned
-        self.s = torch.where(spawned, self.length.expand(E, N) + SPAWN_OFFSET, self.s)
+        start = self.length.expand(E, N) + SPAWN_OFFSET
+        if ahead is not None:
+            ahead_new = torch.zeros(E, N + 1, device=self.device)
+            ahead_new.scatter_(1, slot, ahead)
+            start = start + ahead_new[:, :N]
+        self.s = torch.where(spawned, start, self.s)
         self.v = torch.where(spawned, self.spawn_speed.expand(E, N), self.v)
         self.accel = self.accel.masked_fill(spawned, 0.0)
         self.age = self.age.masked_fill(spawned, 0)
