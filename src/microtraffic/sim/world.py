@@ -78,7 +78,8 @@ class WorldConfig:
     lets a new vehicle appear part-way down its entry lane, up to that far past the lane's
     start (uniformly drawn), with room left to stop before the lane's end and nobody between
     it and the start: a training situation with little time before the give-way line, as on
-    short arms, without drawing short arms (0: at the start, the default).
+    short arms, without drawing short arms (0: at the start, the default). A layout with an
+    entry lane too short for the spawn clearance keeps every vehicle at the start.
     """
 
     dt: float = 0.2
