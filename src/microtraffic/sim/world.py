@@ -256,7 +256,8 @@ class World:
         self.entry_counts = counts[entry_map[lay]].to(self.device)  # [E, n_entries]
         self._entry_rates = rates[entry_map[lay]]  # [E, n_entries] vehicles/s, float64 on CPU
         # how far down its entry lane a new vehicle may appear: spawn_ahead, but with room to
-        # stop before the lane's end from the spawn speed, and a gap (none on short entries)
+        # stop before the lane's end from the spawn speed plus two spawn gaps (10.25 m at the
+        # default 5 m/s); none on short entries, which spawn through the route map
         stop_room = float(self.spawn_speed.max() ** 2 / (2 * SPAWN_BRAKE)) + 2 * SPAWN_GAP
         room = (torch.tensor(lane_len, **f)[entry_map[lay].to(self.device)]
                 - float(self.length.max()) - SPAWN_OFFSET - stop_room)
@@ -397,11 +398,9 @@ class World:
             return blocked
         # an entry lane has no predecessor: only vehicles that started there are on it
         entry = self.net.entry[self.route]  # [E, N]
-        if ahead is None:
-            near = alive & (self.s - self.length < self.spawn_clear)
-            return (near[:, :, None] & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
-        reach = self.spawn_clear + ahead[:, None, :]  # [E, 1, ne] from the entry's start
-        near = alive[:, :, None] & ((self.s - self.length)[:, :, None] < reach)  # [E, N, ne]
+        # how far from the entry's start a rear blocks it: a number, or [E, 1, ne] with ahead
+        reach = self.spawn_clear if ahead is None else self.spawn_clear + ahead[:, None, :]
+        near = alive[:, :, None] & ((self.s - self.length)[:, :, None] < reach)
         return (near & (entry[:, :, None] == self.entry_of[:, None, :])).any(1)
 
     def set_demand_scale(self, scale: float) -> None:
