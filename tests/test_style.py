@@ -103,10 +103,32 @@ def test_fixed_values_pin_the_style():
     ({"fixed": {"mood": 1.0}}, r"unknown style key 'mood'"),
     ({"weights": {"comfort": 1.0}}, r"unknown reward term 'comfort'"),
     ({"fixed": {"target_speed": 0.0}}, r"target_speed must be positive"),
+    ({"draws": {"aggressiveness": "beta"}},
+     r"style draw aggressiveness='beta'; expected one of \['uniform', 'arcsine'\]"),
+    ({"draws": {"mood": "arcsine"}}, r"unknown style key 'mood' in draws"),
 ])
 def test_bad_style_input(kwargs, pattern):
     with pytest.raises(ValueError, match=pattern):
         DrivingStyle(**kwargs)
+
+
+def test_arcsine_draw_puts_more_drivers_at_the_ends_of_its_range():
+    gen = torch.Generator().manual_seed(0)
+    style = DrivingStyle(draws={"aggressiveness": "arcsine"}, ranges={"target_speed": (4.0, 8.0)})
+    values = style.sample(torch.Size([20000]), gen)
+    aggr, speed = values[:, 0], values[:, 1]
+    assert aggr.min() >= 0.0 and aggr.max() <= 1.0
+    # Beta(1/2, 1/2): P(a < 0.1) = 2/pi asin(sqrt(0.1)) = 0.205 (uniform: 0.1), variance 1/8
+    near_ends = ((aggr < 0.1) | (aggr > 0.9)).float().mean()
+    assert abs(float(near_ends) - 0.41) < 0.02
+    assert abs(float(aggr.var()) - 1 / 8) < 0.005
+    assert abs(float(aggr.mean()) - 0.5) < 0.01
+    # the other key keeps its uniform draw over its own range
+    assert abs(float(((speed < 4.4) | (speed > 7.6)).float().mean()) - 0.2) < 0.02
+    # the default draw is uniform, bit for bit what it was
+    plain = DrivingStyle().sample(torch.Size([5]), torch.Generator().manual_seed(3))
+    u = torch.rand(torch.Size([5]), generator=torch.Generator().manual_seed(3))
+    assert torch.equal(plain[:, 0], u)
 
 
 def test_earlier_outputs_keep_their_values_as_vehicles_respawn():

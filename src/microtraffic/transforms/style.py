@@ -20,7 +20,10 @@ while speeding costs both the same. The transform writes ``(group, "reward_weigh
 step's input, where the env reads them: the reward is still built once, by the env.
 
 ``aggressiveness`` is drawn in [0, 1] and ``target_speed`` in [4.5, 8.5] m/s by default
-(uniformly; ranges configurable); ``fixed`` pins values for evaluation sweeps. The observation
+(uniformly; ranges configurable); ``draws`` may draw a key from the arcsine distribution
+instead (Beta(1/2, 1/2) over its range: twice the vehicles near each end, and 1.5x the
+variance, for a dial learnt from the contrast between styles); ``fixed`` pins values for
+evaluation sweeps. The observation
 gains ``aggressiveness`` and ``target_speed / speed_scale``; ``(group, "style", key)`` holds the
 raw values ``[E, n, 1]`` for metrics.
 
@@ -49,6 +52,8 @@ DEFAULT_RANGES: dict[str, tuple[float, float]] = {
     "aggressiveness": (0.0, 1.0),
     "target_speed": (4.5, 8.5),
 }
+# how a style key may be drawn over its range
+DRAWS: tuple[str, ...] = ("uniform", "arcsine")
 # Chosen on the roundabout with the main job's recipe (its env uses danger_time=4.0;
 # docs/pretrained.md), 8-minute runs: danger 1.0 kept crashes as rare as 0.2 did (under 1 %) and
 # made drivers accept longer gaps; danger 3.0 widened the gaps further (6.6 s calm, 6.1 s
@@ -81,7 +86,10 @@ class DrivingStyle(PerVehicleTransform):
     Args:
         groups: agent groups to condition (default: every group the env rewards with named
             ``reward_terms``).
-        ranges: ``{style key: (low, high)}`` to draw from uniformly; ``low < high``.
+        ranges: ``{style key: (low, high)}`` to draw from; ``low < high``.
+        draws: ``{style key: "uniform" | "arcsine"}``, how a key is drawn over its range
+            (default uniform). The arcsine law puts more drivers at the dial's ends, whose
+            rewards differ most.
         fixed: ``{style key: value}`` to pin (evaluation); overrides ``ranges``.
         weights: the style's reward-term weights (see the module docstring), overriding
             :data:`DEFAULT_WEIGHTS`; unknown names are errors.
@@ -97,6 +105,7 @@ class DrivingStyle(PerVehicleTransform):
         groups: Sequence[str] | None = None,
         *,
         ranges: Mapping[str, Sequence[float]] | None = None,
+        draws: Mapping[str, str] | None = None,
         fixed: Mapping[str, float] | None = None,
         weights: Mapping[str, float] | None = None,
         speed_scale: float = 10.0,
@@ -116,6 +125,12 @@ class DrivingStyle(PerVehicleTransform):
                     "(use fixed= to pin a single value)"
                 )
             self.ranges[key] = (lo, hi)
+        self.draws = {key: "uniform" for key in STYLE_KEYS}
+        for key, law in (draws or {}).items():
+            _check_key(key, "draws")
+            if law not in DRAWS:
+                raise ValueError(f"style draw {key}={law!r}; expected one of {list(DRAWS)}")
+            self.draws[key] = law
         self.fixed = {}
         for key, value in (fixed or {}).items():
             _check_key(key, "fixed")
@@ -141,7 +156,10 @@ class DrivingStyle(PerVehicleTransform):
                 cols.append(torch.full(shape, self.fixed[key]))
             else:
                 lo, hi = self.ranges[key]
-                cols.append(lo + (hi - lo) * torch.rand(shape, generator=generator))
+                u = torch.rand(shape, generator=generator)
+                if self.draws[key] == "arcsine":  # the inverse of its CDF, 2/pi asin(sqrt x)
+                    u = torch.sin(u * (torch.pi / 2)).square()
+                cols.append(lo + (hi - lo) * u)
         return torch.stack(cols, -1)
 
     def write(self, td: TensorDictBase, group: str, values: torch.Tensor) -> None:
@@ -175,7 +193,7 @@ class DrivingStyle(PerVehicleTransform):
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(groups={self._groups}, ranges={self.ranges}, "
-                f"fixed={self.fixed})")
+                f"draws={self.draws}, fixed={self.fixed})")
 
 
 def make_style(**kwargs: Any) -> DrivingStyle:
