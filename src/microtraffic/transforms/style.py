@@ -89,7 +89,8 @@ class DrivingStyle(PerVehicleTransform):
         ranges: ``{style key: (low, high)}`` to draw from; ``low < high``.
         draws: ``{style key: "uniform" | "arcsine"}``, how a key is drawn over its range
             (default uniform). The arcsine law puts more drivers at the dial's ends, whose
-            rewards differ most.
+            rewards differ most (docs/pretrained.md's ladder: no steeper dial at the demo's
+            budget; off in the shipped recipe).
         fixed: ``{style key: value}`` to pin (evaluation); overrides ``ranges``.
         weights: the style's reward-term weights (see the module docstring), overriding
             :data:`DEFAULT_WEIGHTS`; unknown names are errors.
