@@ -167,7 +167,7 @@ def test_an_unknown_env_or_transform_kwarg_is_a_value_error_listing_the_accepted
                                          r"accepted: .*danger_time.*num_envs"):
         envs.make("roundabout", num_envz=4)
     with pytest.raises(ValueError, match=r"'rangez' for transform plugin 'style' \(did you mean "
-                                         r"'ranges'\?\); accepted: fixed, groups, .*ranges"):
+                                         r"'ranges'\?\); accepted: draws, fixed, groups, .*ranges"):
         transforms.make("style", rangez={"aggressiveness": (0.0, 1.0)})
     with pytest.raises(ValueError, match=r"'foo' for env plugin 'gym'; accepted: device, id, "
                                          r"num_envs, seed, and those of CartPoleEnv.__init__\(\)"):
