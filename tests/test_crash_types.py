@@ -23,8 +23,11 @@ def _drive(w, steps):
     w.interaction = w._interact()
     rec = CrashRecorder(w)
     crashed = torch.zeros(1, 2, dtype=torch.bool)
+    rec.rear_ended = torch.zeros(1, 2, dtype=torch.bool)  # the world's own flag, per slot
     for _ in range(steps):
-        crashed |= w.step(torch.zeros(1, 2)).crashed
+        out = w.step(torch.zeros(1, 2))
+        crashed |= out.crashed
+        rec.rear_ended |= out.rear_ended
         rec.observe()
     return rec, crashed
 
@@ -39,6 +42,21 @@ def test_running_into_a_standing_leader_is_a_rear_end_crash_outside_the_junction
     assert (types.rear_end, types.at_conflict, types.other) == (2, 0, 0)
     assert types.in_junction == 0
     assert rec.result(slice(0, 1)).rear_end == 1  # per slot range, as per group
+    # the world tells the one run into (slot 1) from the one that ran into it
+    assert rec.rear_ended.tolist() == [[False, True]]
+
+
+def test_a_car_hit_from_behind_inside_its_junction_keeps_the_blame(net):
+    a, b, k = merge_conflict(net)
+    w = empty_world(net)
+    point = float(w.conflicts.point[0, 0, a, b, k])
+    place(w, 1, a, point - 1.0, 0.0)  # entering: past its give-way line, stopped short of the ring
+    place(w, 0, a, point - 1.0 - float(w.length[0]) - 3.0, 10.0)  # 3 m behind it at 10 m/s
+    w.interaction = w._interact()
+    assert w.interaction.in_junction[0].tolist() == [False, True]
+    rec, crashed = _drive(w, 5)
+    assert crashed.all() and rec.result().rear_end == 2
+    assert not rec.rear_ended.any()  # it stood where it should not: the crash is its too
 
 
 def test_two_cars_meeting_at_a_merge_crash_at_a_conflict(net):
@@ -54,6 +72,7 @@ def test_two_cars_meeting_at_a_merge_crash_at_a_conflict(net):
     # the entering car had crossed its give-way line (inside the junction); the ring car is
     # counted outside: a junction spans a route from its give-way line to the merge point
     assert (rec.result(slice(0, 1)).in_junction, rec.result(slice(1, 2)).in_junction) == (1, 0)
+    assert not rec.rear_ended.any()  # side by side: neither was run into from behind
 
 
 def test_traffic_metrics_count_every_crash_by_type():
@@ -63,3 +82,24 @@ def test_traffic_metrics_count_every_crash_by_type():
     assert m.crashed_rear_end + m.crashed_at_conflict + m.crashed_other == m.crashed
     assert 0 <= m.crashed_in_junction <= m.crashed
     assert m.to_dict()["rear_end_share"] == pytest.approx(m.crashed_rear_end / m.crashed)
+
+
+def test_the_rear_ended_term_takes_the_crash_price_off_the_car_run_into(net):
+    from microtraffic.envs.reward import NEUTRAL_WEIGHTS, combine, reward_terms
+
+    w = empty_world(net)
+    place(w, 1, 0, 30.0, 0.0)  # standing on the approach
+    place(w, 0, 0, 30.0 - float(w.length[0]) - 3.0, 10.0)
+    w.interaction = w._interact()
+    for _ in range(5):
+        out = w.step(torch.zeros(1, 2))
+        if out.crashed.any():
+            break
+    assert out.crashed.all()
+    terms = reward_terms(out, w.v, w.target_speed)
+    assert terms["rear_ended"].tolist() == [[0.0, 1.0]]
+    assert NEUTRAL_WEIGHTS["rear_ended"] == 0  # off unless a style or the env's weights say
+    both = combine(terms, {**NEUTRAL_WEIGHTS, "crash": 5.0}).tolist()[0]
+    blamed = combine(terms, {**NEUTRAL_WEIGHTS, "crash": 5.0, "rear_ended": 5.0}).tolist()[0]
+    assert blamed[0] == pytest.approx(both[0])  # the follower pays the crash in full
+    assert blamed[1] == pytest.approx(both[1] + 5.0)  # the car it ran into pays none of it

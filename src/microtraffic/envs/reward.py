@@ -23,6 +23,12 @@ signed terms, so the reward is a weighted sum with non-negative weights:
 * ``short_gap``: ``-max(1 - g / danger_time, 0)`` for crossing a give-way line with the nearest
   priority vehicle ``g`` s away (the accepted gap), 0 without one: the ``danger`` event graded,
   so that a longer gap always costs less, not only one past ``danger_time`` (neutral weight 0).
+* ``rear_ended``: +1 for a crashed vehicle that its follower ran into from behind while it was
+  outside a junction (queued at its give-way line, on the ring, on its exit; the world's
+  ``StepOutput.rear_ended``): the ``crash`` term fires for both vehicles of a collision, and
+  a weight equal to ``crash``'s takes its price off the one that could not have avoided it, so
+  that waiting in a queue is not taught as dangerous (neutral weight 0; docs/pretrained.md's
+  ladder: no fewer crashes at the demo's budget).
 
 :func:`combine` is the only place where terms and weights meet. Weights are the env's
 (``reward_weights``, default :data:`NEUTRAL_WEIGHTS`), or per vehicle where an input carries
@@ -43,7 +49,7 @@ __all__ = ["REWARD_TERMS", "NEUTRAL_WEIGHTS", "MIN_TARGET_SPEED", "COMFORT_BRAKE
            "combine"]
 
 REWARD_TERMS: tuple[str, ...] = ("goal", "crash", "danger", "yield_violation", "indecision",
-                                 "speed", "slow", "tailgate", "short_gap")
+                                 "speed", "slow", "tailgate", "short_gap", "rear_ended")
 NEUTRAL_WEIGHTS: dict[str, float] = {
     "goal": 1.0,
     "crash": 1.0,
@@ -54,6 +60,7 @@ NEUTRAL_WEIGHTS: dict[str, float] = {
     "slow": 0.0,
     "tailgate": 0.0,
     "short_gap": 0.0,
+    "rear_ended": 0.0,
 }
 MIN_TARGET_SPEED = 0.1  # m/s: floor of the target speed in the speed term's denominator
 COMFORT_BRAKE = 2.0  # m/s^2: IDM's comfortable deceleration (agents.IDMParams.comfort_brake)
@@ -86,6 +93,7 @@ def reward_terms(out: StepOutput, speed: Tensor, target_speed: Tensor,
         "slow": torch.where(out.acted, below_target, zeros),
         "tailgate": tailgate,
         "short_gap": short_gap,
+        "rear_ended": zeros if out.rear_ended is None else out.rear_ended.float(),
     }
 
 

@@ -61,6 +61,9 @@ class StepOutput:
     standing: Tensor  # still although nothing is in the way
     travel_time: Tensor  # s, NaN unless the vehicle ended in this step
     entry_gap: Tensor  # s, NaN unless the vehicle crossed a give-way line in this step
+    # crashed only because its follower ran into it from behind, outside a junction (None: a
+    # simulator that does not tell; the reward's ``rear_ended`` term is then 0)
+    rear_ended: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -501,7 +504,7 @@ class World:
         self.v = torch.where(acted, v_new, self.v)
         self.age = self.age + acted.long()
 
-        crashed = self._crashes(acted)
+        crashed, rear_ended = self._crashes(acted)
         arrived = acted & (self.s >= self.net.length[self.route]) & ~crashed
         timed_out = acted & (self.age >= self.max_vehicle_steps) & ~crashed & ~arrived
         self.ending = crashed | arrived | timed_out
@@ -523,10 +526,12 @@ class World:
             standing=standing,
             travel_time=travel,
             entry_gap=entry_gap,
+            rear_ended=rear_ended,
         )
 
-    def _crashes(self, acted: Tensor) -> Tensor:
-        """Vehicles whose footprint overlaps another one; the exact separating-axis test runs
+    def _crashes(self, acted: Tensor) -> tuple[Tensor, Tensor]:
+        """Vehicles whose footprint overlaps another one, and those of them that were only
+        run into from behind (see :meth:`_rear_ended`); the exact separating-axis test runs
         only on the pairs whose bounding circles touch. The overlapping pairs are kept in
         ``crash_pairs`` (what :mod:`microtraffic.eval.crashes` classifies)."""
         xy, heading = self.pose()
@@ -537,7 +542,7 @@ class World:
         e, i, j = cand.nonzero(as_tuple=True)
         self.crash_pairs = self._no_crash_pairs
         if len(e) == 0:
-            return crashed
+            return crashed, crashed
         pair_xy = torch.stack([xy[e, i], xy[e, j]], 1)[None]  # [1, M, 2, 2]
         pair_h = torch.stack([heading[e, i], heading[e, j]], 1)[None]
         hl = torch.stack([self.length[i], self.length[j]], 1)[None] / 2
@@ -545,7 +550,20 @@ class World:
         hit = rectangles_overlap(pair_xy[0], pair_h[0], hl[0], hw[0])[:, 0, 1]
         crashed[e[hit], i[hit]] = True
         self.crash_pairs = torch.stack([e[hit], i[hit], j[hit]], 1)
-        return crashed
+        return crashed, self._rear_ended(crashed, e[hit], i[hit], j[hit])
+
+    def _rear_ended(self, crashed: Tensor, e: Tensor, i: Tensor, j: Tensor) -> Tensor:
+        """The crashed vehicles that did nothing the crash should teach them: in every pair
+        ``(e, i, j)`` they are in, ``i`` was ``j``'s leader at the step's start (not the other
+        way round) and was outside a junction then (in a queue, on the ring or an exit). A car
+        that nosed into the ring and was hit there was inside its junction: it keeps the blame.
+        The relations are those the step started from, as :mod:`microtraffic.eval.crashes`
+        classifies a rear-end."""
+        it = self.interaction  # not yet recomputed: the relations before the move
+        struck = ((it.leader[e, j] == i) & (it.leader[e, i] != j) & ~it.in_junction[e, i])
+        at_fault = torch.zeros_like(crashed)
+        at_fault[e[~struck], i[~struck]] = True
+        return crashed & ~at_fault
 
     def _events(self, it: Interaction, acted: Tensor, s_prev: Tensor
                 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:

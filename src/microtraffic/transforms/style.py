@@ -10,7 +10,7 @@ rewarded for its own personality:
              + (1 - aggressiveness) * (w_danger * danger + w_yield * yield_violation
                                        + w_short_gap * short_gap)
              + w_indecision * indecision + w_speed * speed + aggressiveness * w_slow * slow
-             + w_tailgate * tailgate
+             + w_tailgate * tailgate + w_rear_ended * rear_ended
 
 where the env's ``speed`` term, ``-min(|v - v_target| / v_target, 1)``, and its ``slow`` term
 (the same, counted only below the target) are measured against the vehicle's own
@@ -69,6 +69,7 @@ DEFAULT_WEIGHTS: dict[str, float] = {
     "slow": 0.0,
     "tailgate": 0.0,
     "short_gap": 0.0,
+    "rear_ended": 0.0,
 }
 # the terms whose weight falls as aggressiveness rises, and those whose weight rises with it
 CAUTION_TERMS = ("danger", "yield_violation", "short_gap")
