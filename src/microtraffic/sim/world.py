@@ -542,7 +542,7 @@ class World:
         e, i, j = cand.nonzero(as_tuple=True)
         self.crash_pairs = self._no_crash_pairs
         if len(e) == 0:
-            return crashed, crashed
+            return crashed, torch.zeros_like(acted)  # two tensors: neither aliases the other
         pair_xy = torch.stack([xy[e, i], xy[e, j]], 1)[None]  # [1, M, 2, 2]
         pair_h = torch.stack([heading[e, i], heading[e, j]], 1)[None]
         hl = torch.stack([self.length[i], self.length[j]], 1)[None] / 2
