@@ -20,30 +20,32 @@ def net():
 
 
 def _drive(w, steps):
+    """The recorder, and per slot whether it crashed and whether the world flagged it as run
+    into from behind."""
     w.interaction = w._interact()
     rec = CrashRecorder(w)
     crashed = torch.zeros(1, 2, dtype=torch.bool)
-    rec.rear_ended = torch.zeros(1, 2, dtype=torch.bool)  # the world's own flag, per slot
+    rear_ended = torch.zeros(1, 2, dtype=torch.bool)
     for _ in range(steps):
         out = w.step(torch.zeros(1, 2))
         crashed |= out.crashed
-        rec.rear_ended |= out.rear_ended
+        rear_ended |= out.rear_ended
         rec.observe()
-    return rec, crashed
+    return rec, crashed, rear_ended
 
 
 def test_running_into_a_standing_leader_is_a_rear_end_crash_outside_the_junction(net):
     w = empty_world(net)
     place(w, 1, 0, 30.0, 0.0)  # standing on the approach
     place(w, 0, 0, 30.0 - float(w.length[0]) - 3.0, 10.0)  # 3 m behind it at 10 m/s
-    rec, crashed = _drive(w, 5)
+    rec, crashed, rear_ended = _drive(w, 5)
     assert crashed.all()
     types = rec.result()
     assert (types.rear_end, types.at_conflict, types.other) == (2, 0, 0)
     assert types.in_junction == 0
     assert rec.result(slice(0, 1)).rear_end == 1  # per slot range, as per group
     # the world tells the one run into (slot 1) from the one that ran into it
-    assert rec.rear_ended.tolist() == [[False, True]]
+    assert rear_ended.tolist() == [[False, True]]
 
 
 def test_a_car_hit_from_behind_inside_its_junction_keeps_the_blame(net):
@@ -54,9 +56,9 @@ def test_a_car_hit_from_behind_inside_its_junction_keeps_the_blame(net):
     place(w, 0, a, point - 1.0 - float(w.length[0]) - 3.0, 10.0)  # 3 m behind it at 10 m/s
     w.interaction = w._interact()
     assert w.interaction.in_junction[0].tolist() == [False, True]
-    rec, crashed = _drive(w, 5)
+    rec, crashed, rear_ended = _drive(w, 5)
     assert crashed.all() and rec.result().rear_end == 2
-    assert not rec.rear_ended.any()  # it stood where it should not: the crash is its too
+    assert not rear_ended.any()  # it stood where it should not: the crash is its too
 
 
 def test_two_cars_meeting_at_a_merge_crash_at_a_conflict(net):
@@ -65,14 +67,14 @@ def test_two_cars_meeting_at_a_merge_crash_at_a_conflict(net):
     # both fronts 6 m before the merge point at the same speed: they reach it side by side
     place(w, 1, b, float(w.conflicts.point[0, 0, b, a, k]) - 6.0, 5.0)  # on the ring
     place(w, 0, a, float(w.conflicts.point[0, 0, a, b, k]) - 6.0, 5.0)  # entering
-    rec, crashed = _drive(w, 8)
+    rec, crashed, rear_ended = _drive(w, 8)
     assert crashed.all()
     types = rec.result()
     assert (types.rear_end, types.at_conflict, types.other) == (0, 2, 0)
     # the entering car had crossed its give-way line (inside the junction); the ring car is
     # counted outside: a junction spans a route from its give-way line to the merge point
     assert (rec.result(slice(0, 1)).in_junction, rec.result(slice(1, 2)).in_junction) == (1, 0)
-    assert not rec.rear_ended.any()  # side by side: neither was run into from behind
+    assert not rear_ended.any()  # side by side: neither was run into from behind
 
 
 def test_traffic_metrics_count_every_crash_by_type():
