@@ -28,12 +28,14 @@ def _env(**kw):
                 danger_time=4.0, **kw)
 
 
-@pytest.mark.parametrize("leader_braking", [False, True])
-def test_background_vehicles_follow_the_frozen_policy_and_are_no_agents(leader_braking):
-    """Whatever the env's own learners observe, the frozen policy reads the features it was
-    trained on."""
+@pytest.mark.parametrize(("leader_braking", "leader_brake"),
+                         [(False, 2.0), (True, 2.0), (True, 4.0)])
+def test_background_vehicles_follow_the_frozen_policy_and_are_no_agents(leader_braking,
+                                                                        leader_brake):
+    """Whatever the env's own learners observe (a harder-braking leader in their needed
+    braking too), the frozen policy reads the features it was trained on."""
     env = _env(background_style={"aggressiveness": 0.2, "target_speed": 7.0},
-               leader_braking=leader_braking)
+               leader_braking=leader_braking, leader_brake=leader_brake)
     check_env_specs(env)
     assert env.action_spec["car", "action"].shape == (4, 4)  # learners only
     frozen = recipes.load_policy(pretrained_path(), num_envs=1).actors["car"]

@@ -352,6 +352,13 @@ def test_features_give_the_braking_needed_behind_the_leader(net):
     torch.testing.assert_close(f[:, 1], expected)
     assert (f[:, 0] == 0).all()  # no leader
     assert 0 < f[1, 1] < f[0, 1] < 1 and f[2, 1] == 1  # nearer a slow leader: more braking
+    # a leader that can brake at 4 m/s^2 leaves less room: more braking needed, and only then
+    hard = features(w, leader_braking=True, leader_brake=4.0)[..., OWN_FEATURES]
+    room4 = gap + w.v[:, 0] ** 2 / (2 * 4.0)
+    torch.testing.assert_close(hard[:, 1], (w.v[:, 1] ** 2 / (2 * room4.clamp_min(0.5))
+                                            / 3.0).clamp(0, 1))
+    assert hard[0, 1] > f[0, 1] and hard[1, 1] == f[1, 1]  # a stopped leader: no difference
+    assert (hard[:, 0] == 0).all()
 
 
 def test_discrete_idm_picks_the_largest_action_within_the_tolerance():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -253,6 +255,28 @@ def test_leader_braking_adds_one_feature_and_is_refused_without_features():
     assert ((needed >= 0) & (needed <= 1)).all() and needed.max() > 0
     with pytest.raises(ValueError, match="leader_braking=True is a feature; obs_mode='raster'"):
         envs.make("roundabout", obs_mode="raster", leader_braking=True)
+
+
+def test_leader_brake_sets_the_leaders_braking_of_the_needed_braking():
+    """``leader_brake`` is the leader's braking that the feature (and the tailgate term) assume:
+    the same random drive, with a harder-braking leader, needs at least as much braking, more
+    behind a moving leader; a rate that is no braking is refused, naming the value."""
+    def drive(**kw):
+        env = envs.make("roundabout", num_envs=2, seed=0, leader_braking=True,
+                        reward_weights={"tailgate": 1.0}, **kw)
+        torch.manual_seed(0)
+        return env.rollout(100, break_when_any_done=False)["next", "car"]
+
+    soft, hard = drive(), drive(leader_brake=4.0)
+    torch.testing.assert_close(soft["info", "speed"], hard["info", "speed"])  # the same drive
+    f2, f4 = (td["observation"][..., OWN_FEATURES] for td in (soft, hard))
+    assert (f4 >= f2).all() and (f4 > f2).any()
+    t2, t4 = (td["reward_terms", "tailgate"] for td in (soft, hard))
+    assert (t4 <= t2).all() and (t4 < t2).any()
+    for bad in (0, -2.0, float("inf"), True, "4"):
+        with pytest.raises(ValueError, match=f"leader_brake must be a braking rate > 0 in "
+                                             f"m/s\\^2, got {re.escape(repr(bad))}"):
+            envs.make("roundabout", leader_brake=bad)
 
 
 def test_tailgate_term_prices_following_closer_than_a_comfortable_stop():

@@ -19,6 +19,8 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from microtraffic.sim.features import LEADER_BRAKE
+
 __all__ = ["LearnedDriver", "DEFAULT_PASSIVE_STYLE"]
 
 DEFAULT_PASSIVE_STYLE = {"aggressiveness": 0.5, "target_speed": 6.5}  # mid-range of training
@@ -52,6 +54,7 @@ class LearnedDriver:
         self.speed_scale = float(styled[0].get("speed_scale", 10.0)) if styled else None
         # the features it was trained on, whatever the env it drives in observes itself
         self.leader_braking = bool(spec["kwargs"].get("leader_braking", False))
+        self.leader_brake = float(spec["kwargs"].get("leader_brake", LEADER_BRAKE))
         policy = recipes.load_policy(data, **{"num_envs": 1})
         if len(policy.actors) != 1:
             raise ValueError(f"background_policy {str(checkpoint)!r} has groups "

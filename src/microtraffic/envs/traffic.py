@@ -33,7 +33,14 @@ from microtraffic.envs import passive
 from microtraffic.envs.reward import NEUTRAL_WEIGHTS, REWARD_TERMS, combine, reward_terms
 from microtraffic.sim import layouts
 from microtraffic.sim.draw import top_view
-from microtraffic.sim.features import OWN_STATE, braking_to_leader, features, num_features, numeric
+from microtraffic.sim.features import (
+    LEADER_BRAKE,
+    OWN_STATE,
+    braking_to_leader,
+    features,
+    num_features,
+    numeric,
+)
 from microtraffic.sim.layouts import RoundaboutDraw
 from microtraffic.sim.network import Network, RoadNetwork, union
 from microtraffic.sim.world import World, WorldConfig
@@ -105,7 +112,9 @@ class TrafficEnv(EnvBase):
     with the fixed ``background_style``: passive agents, which act but are no agents of the
     env and so send no updates (:mod:`microtraffic.envs.passive`). ``leader_braking`` adds one
     feature per vehicle, the braking it needs behind its leader
-    (:func:`~microtraffic.sim.features.braking_to_leader`; features mode only).
+    (:func:`~microtraffic.sim.features.braking_to_leader`; features mode only), should the
+    leader brake at ``leader_brake`` m/s^2 (default 2, the built-in car's hardest action; the
+    reward's ``tailgate`` term reads the same braking).
     ``demand_curriculum`` ``(start, until)`` is a curriculum over demand while training: the
     arrival rates scaled by ``start`` at the beginning, rising linearly to the full demand once
     the share ``until`` of the budget is spent (:meth:`set_training_progress`, called by every
@@ -130,6 +139,7 @@ class TrafficEnv(EnvBase):
         max_steps: int | None = None,
         neighbours: int = 4,
         leader_braking: bool = False,
+        leader_brake: float = LEADER_BRAKE,
         demand_curriculum: Sequence[float] | None = None,
         raster_size: int = 84,
         raster_extent: float = 50.0,
@@ -144,6 +154,10 @@ class TrafficEnv(EnvBase):
         if leader_braking and obs_mode != "features":
             raise ValueError(f"leader_braking=True is a feature; obs_mode={obs_mode!r} has "
                              "none (use obs_mode='features')")
+        if (isinstance(leader_brake, bool) or not isinstance(leader_brake, (int, float))
+                or not math.isfinite(leader_brake) or leader_brake <= 0):
+            raise ValueError(f"leader_brake must be a braking rate > 0 in m/s^2, got "
+                             f"{leader_brake!r}")
         if action_mode not in ACTION_MODES:
             raise ValueError(
                 f"unknown action_mode {action_mode!r}; expected one of {list(ACTION_MODES)}"
@@ -172,6 +186,7 @@ class TrafficEnv(EnvBase):
         self.max_steps = max_steps
         self.neighbours = int(neighbours)
         self.leader_braking = bool(leader_braking)
+        self.leader_brake = float(leader_brake)
         self.reward_weights = weights
         self.background_driver = background_driver or IDMParams()
         # passive agents: background slots driven by a frozen learned policy instead of IDM
@@ -376,8 +391,11 @@ class TrafficEnv(EnvBase):
                 accel[:, bg] = ia[:, bg]
             else:
                 lb = self.background_policy.leader_braking
-                feats = (self._features if self._features is not None and lb == self.leader_braking
-                         else features(w, self.neighbours, leader_braking=lb))
+                brake = self.background_policy.leader_brake
+                same = lb == self.leader_braking and (not lb or brake == self.leader_brake)
+                feats = (self._features if self._features is not None and same
+                         else features(w, self.neighbours, leader_braking=lb,
+                                       leader_brake=brake))
                 accel[:, bg] = self.background_policy.accelerations(feats[:, bg],
                                                                     w.active[:, bg])
         return accel
@@ -410,7 +428,7 @@ class TrafficEnv(EnvBase):
         accel = self._accelerations(tensordict)
         out = w.step(accel)
         it = w.interaction
-        needed = braking_to_leader(w.v, it.leader_gap, it.leader_speed)
+        needed = braking_to_leader(w.v, it.leader_gap, it.leader_speed, self.leader_brake)
         terms = reward_terms(out, w.v, w.target_speed, needed, w.danger_time)
         reward = combine(terms, self._weights(tensordict))
         root_trunc = torch.zeros(self.num_envs, 1, dtype=torch.bool, device=self.device)
@@ -445,7 +463,8 @@ class TrafficEnv(EnvBase):
         present, valid = w.active, w.alive()
         if self.obs_mode == "features":
             obs = self._features = features(w, self.neighbours, leader_braking=self.leader_braking,
-                                            needed_braking=needed_braking)
+                                            needed_braking=needed_braking,
+                                            leader_brake=self.leader_brake)
             pixels = None
         else:
             obs = numeric(w)

@@ -7,7 +7,7 @@ Per vehicle, ``8 + 7 * k`` floats (``9 + 7 * k`` with ``leader_braking``), each 
   (1 if none), whether it gives way there, gap to the leader / ``d_ref`` (1 if none), leader
   speed / ``v_ref``, distance to goal / 100, elapsed time / time limit, and with
   ``leader_braking`` the braking it needs to stop behind its leader should the leader brake at
-  ``LEADER_BRAKE``, / 3 (in [0, 1], 0 without a leader);
+  ``leader_brake`` (default ``LEADER_BRAKE``), / 3 (in [0, 1], 0 without a leader);
 * the ``k`` nearest vehicles (by their distance to the shared conflict point) on routes that
   conflict with the own route ahead: present flag, their distance to that point / ``d_ref``,
   their speed / ``v_ref``, whether the own vehicle gives way to them there, the own distance to
@@ -38,7 +38,8 @@ OWN_STATE = ("speed", "accel", "remaining", "age")
 V_REF = 10.0  # m/s
 A_REF = 3.0  # m/s^2
 REMAINING_REF = 100.0  # m
-LEADER_BRAKE = 2.0  # m/s^2: the leader's assumed braking (the built-in car's hardest action)
+LEADER_BRAKE = 2.0  # m/s^2: the leader's assumed braking (the built-in car's hardest action;
+# an env whose action set brakes harder says so with its ``leader_brake``)
 MIN_STOP_ROOM = 0.5  # m: the room to stop in is at least this (needed braking stays finite)
 
 
@@ -61,11 +62,12 @@ def numeric(world: World) -> Tensor:
     return torch.where(world.active[..., None], out, torch.zeros_like(out))
 
 
-def braking_to_leader(v: Tensor, leader_gap: Tensor, leader_speed: Tensor) -> Tensor:
+def braking_to_leader(v: Tensor, leader_gap: Tensor, leader_speed: Tensor,
+                      leader_brake: float = LEADER_BRAKE) -> Tensor:
     """The constant deceleration (m/s^2) that stops a vehicle at speed ``v`` behind a leader
-    ``leader_gap`` m ahead which brakes at ``LEADER_BRAKE`` from ``leader_speed``; 0 without a
+    ``leader_gap`` m ahead which brakes at ``leader_brake`` from ``leader_speed``; 0 without a
     leader (infinite gap)."""
-    room = leader_gap + leader_speed.square() / (2 * LEADER_BRAKE)
+    room = leader_gap + leader_speed.square() / (2 * leader_brake)
     needed = v.square() / (2 * room.clamp_min(MIN_STOP_ROOM))
     return torch.where(torch.isinf(leader_gap), torch.zeros_like(needed), needed)
 
@@ -82,10 +84,11 @@ def _time_to(dist: Tensor, speed: Tensor, t_ref: float) -> Tensor:
 
 def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0,
              t_ref: float = 10.0, leader_braking: bool = False,
-             needed_braking: Tensor | None = None) -> Tensor:
+             needed_braking: Tensor | None = None, leader_brake: float = LEADER_BRAKE) -> Tensor:
     """Feature observation ``[E, N, num_features(k, leader_braking)]`` (zeros for empty
-    slots); ``needed_braking`` is :func:`braking_to_leader` of this world where the caller
-    has it already (the env's reward reads it too), else it is computed here."""
+    slots); ``needed_braking`` is :func:`braking_to_leader` of this world (with the leader's
+    braking ``leader_brake``) where the caller has it already (the env's reward reads it too),
+    else it is computed here."""
     it = world.interaction
     E, N = world.E, world.N
     # next conflict point ahead on the own route (static: from the route's own table)
@@ -112,7 +115,7 @@ def features(world: World, k: int = 4, v_ref: float = V_REF, d_ref: float = 50.0
         state["age"],
     ]
     if leader_braking:
-        needed = (braking_to_leader(world.v, it.leader_gap, it.leader_speed)
+        needed = (braking_to_leader(world.v, it.leader_gap, it.leader_speed, leader_brake)
                   if needed_braking is None else needed_braking)
         own.append((needed / A_REF).clamp(0.0, 1.0))
     # neighbours: for each j, the conflict with the smallest own distance
