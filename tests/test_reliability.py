@@ -193,11 +193,14 @@ def test_a_stop_signal_saves_a_checkpoint_and_leaves_no_orphans(signals, tmp_pat
 @pytest.mark.skipif(not LINUX, reason="reads worker processes from /proc")
 @pytest.mark.parametrize("pushing", [True, False], ids=["while-training", "during-start-up"])
 def test_workers_exit_when_the_parent_is_killed(pushing, tmp_path):
-    # during start-up a worker is still importing torch: the kernel kills it all the same
+    # during start-up a worker is still importing torch: the kernel kills it all the same once
+    # it is bound, and one killed before that (spawn imports the parent's main module, the
+    # CLI, first) exits when it gets there. On a loaded machine that import alone took over
+    # 10 s (a fresh-clone CI run beside two other jobs on 2 cores), hence 30 s.
     proc, workers = _start_training(tmp_path, pushing=pushing)
     proc.kill()
     proc.wait(timeout=10)
-    assert _gone(workers, within=10), [p for p in workers if _alive(p)]
+    assert _gone(workers, within=30), [p for p in workers if _alive(p)]
 
 
 # -- 4. resume keeps the saved recipe and options ---------------------------------------
