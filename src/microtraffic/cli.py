@@ -72,6 +72,7 @@ HYPER: dict[str, tuple[str, Any]] = {
     "max_grad_norm": ("max_grad_norm", 0.5),
     "entropy_coeff": ("entropy_coeff", 0.01),
     "entropy_coeff_end": ("entropy_coeff_end", None),
+    "average_last": ("average_last", None),
     "critic_coeff": ("critic_coeff", 0.5),
     "reduction": ("reduction", "mean"),
     "update": ("update", "n_steps"),
@@ -127,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--entropy-coeff", type=float, help="weight of the entropy bonus [0.01]")
     h.add_argument("--entropy-coeff-end", type=float, metavar="WEIGHT",
                    help="anneal the entropy weight linearly to this over the budget [constant]")
+    h.add_argument("--average-last", type=float, metavar="SHARE",
+                   help="end with the global weights averaged over this last share of the "
+                        "budget, e.g. 0.1 [off: the last weights]")
     h.add_argument("--critic-coeff", type=float, help="weight of the critic loss [0.5]")
     h.add_argument("--reduction", choices=("mean", "sum"),
                    help="a segment's losses averaged, or summed as Algorithm 4 does [mean]")
@@ -333,6 +337,10 @@ def cmd_train(args: argparse.Namespace) -> int:
           f"episodes in {result.seconds:.1f} s; recent return {result.recent_return:.3f}")
     if result.bad_updates:
         print(f"skipped non-finite updates: {result.bad_updates}")
+    if config.average_last is not None:
+        print(f"weights: the mean of {result.averaged_samples} samples over the last "
+              f"{config.average_last:g} of the budget" if result.averaged_samples else
+              "weights: the last push's (the run stopped before the averaged share began)")
     print(f"checkpoint: {result.checkpoint}")
     return 0 if result.stop_signal is None else 128 + result.stop_signal
 

@@ -27,6 +27,9 @@ class A3CConfig:
     The budget is ``total_frames`` and/or ``max_seconds``; at least one must be set.
     ``lr_schedule="linear"`` anneals the learning rate from ``lr`` to 0 over the budget, as the
     A3C paper does (:meth:`lr_at`); ``"constant"`` keeps ``lr``.
+    ``average_last`` averages the global weights over that last share of the budget
+    (:mod:`~microtraffic.a3c.averaging`): the run ends with their mean instead of its last
+    push, a steadier policy; ``None`` (the default) keeps the last weights.
     ``entropy_coeff_end`` anneals the entropy bonus's weight linearly from ``entropy_coeff``
     to it over the same budget (:meth:`entropy_coeff_at`): explore widely early, sharpen the
     policy late; ``None`` (the default) keeps ``entropy_coeff``.
@@ -62,6 +65,7 @@ class A3CConfig:
     max_grad_norm: float | None = 0.5
     entropy_coeff: float = ENTROPY_COEFF
     entropy_coeff_end: float | None = None
+    average_last: float | None = None
     critic_coeff: float = CRITIC_COEFF
     loss_critic_type: str = "l2"
     reduction: str = "mean"
@@ -111,6 +115,11 @@ class A3CConfig:
         need(self.entropy_coeff_end is None or self.entropy_coeff > 0,
              f"entropy_coeff_end={self.entropy_coeff_end!r} anneals the entropy bonus, but "
              f"entropy_coeff={self.entropy_coeff!r} turns it off; expected entropy_coeff > 0")
+        need(self.average_last is None or (not isinstance(self.average_last, bool)
+                                           and isinstance(self.average_last, (int, float))
+                                           and 0.0 < self.average_last <= 1.0),
+             f"average_last={self.average_last!r}; expected a share of the budget in (0, 1] "
+             "or None (the last weights)")
         need(self.update in UPDATE_MODES,
              f"update={self.update!r}; expected one of {list(UPDATE_MODES)}")
         need(self.total_frames is not None or self.max_seconds is not None,

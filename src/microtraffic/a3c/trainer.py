@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torchrl.envs import EnvBase
 
+from microtraffic.a3c.averaging import WeightAverage
 from microtraffic.a3c.checkpoint import load_checkpoint, load_nets, save_checkpoint
 from microtraffic.a3c.config import A3CConfig
 from microtraffic.a3c.local import JOIN_TIMEOUT, LocalBackend
@@ -66,6 +67,7 @@ class TrainResult:
     worker_spans: dict[int, tuple[float, float]] = field(default_factory=dict)
     bad_updates: dict[str, int] = field(default_factory=dict)  # skipped non-finite, per group
     solved_at: tuple[int, float] | None = None  # (frames, seconds) when target_return was met
+    averaged_samples: int = 0  # weights in the final mean (average_last); 0: the last push's
 
     @property
     def recent_return(self) -> float:
@@ -233,6 +235,7 @@ class A3C:
             for k, net in self.global_nets.items()
         }
         self._backend: Any = None  # the running backend, while training
+        self.averaged_samples = 0  # weights in the last run's mean (average_last)
 
     # -- nets --------------------------------------------------------------------------
     @property
@@ -269,7 +272,8 @@ class A3C:
                 "nets": {k: net.state_dict() for k, net in self.global_nets.items()},
                 "optimizers": {k: opt.state_dict() for k, opt in self.optimizers.items()},
                 "counters": {"frames": self.frames, "updates": self.updates,
-                             "episodes": self.episodes, "elapsed": self.elapsed},
+                             "episodes": self.episodes, "elapsed": self.elapsed,
+                             "averaged_samples": self.averaged_samples},
                 "config": self.config.to_dict(),
                 "meta": self.meta,
             })
@@ -340,19 +344,28 @@ class A3C:
         start = time.monotonic()
         start_elapsed, start_frames = self.elapsed, self.frames
         solved_at: tuple[int, float] | None = None
+        average = (None if cfg.average_last is None
+                   else WeightAverage(self.global_nets, cfg.average_last))
+        self.averaged_samples = 0  # the checkpoints written while it runs hold raw weights
         self._backend = backend
         with _StopSignals() as signals:
             try:
                 backend.start()
                 signals.install()
                 solved_at = self._watch(backend, watch, signals, logger, progress,
-                                        start, start_elapsed, start_frames)
+                                        start, start_elapsed, start_frames, average)
             finally:
                 backend.request_stop()
                 backend.shutdown(watch.receive)
                 progress.close()
                 with backend.snapshot():
                     self.frames, self.updates = backend.counters()
+                    if average is not None:
+                        spent = cfg.budget_spent(self.frames, time.monotonic() - start)
+                        if spent >= average.start:  # the last push belongs to the mean
+                            average.sample(self.global_nets, spent)
+                        self.averaged_samples = average.samples
+                        average.apply(self.global_nets)
                 self.episodes += watch.episodes
                 self.elapsed = start_elapsed + time.monotonic() - start
                 watch.errors += getattr(backend, "errors", [])
@@ -379,13 +392,14 @@ class A3C:
             interrupted=signals.received is not None, stop_signal=signals.received,
             checkpoint=ckpt, worker_updates=watch.worker_updates,
             worker_spans=watch.worker_spans, bad_updates=watch.bad_updates,
-            solved_at=solved_at,
+            solved_at=solved_at, averaged_samples=self.averaged_samples,
         )
 
     def _watch(self, backend: Any, watch: _Watch, signals: _StopSignals, logger: Any,
-               progress: Any, start: float, start_elapsed: float,
-               start_frames: int) -> tuple[int, float] | None:
-        """Read messages until every worker has finished, and stop them when it is time."""
+               progress: Any, start: float, start_elapsed: float, start_frames: int,
+               average: WeightAverage | None = None) -> tuple[int, float] | None:
+        """Read messages until every worker has finished, and stop them when it is time
+        (sampling the weights' mean on the way, with ``average_last``)."""
         cfg = self.config
         last_log = last_ckpt = start
         stopped_at: float | None = None
@@ -412,6 +426,11 @@ class A3C:
                 stopped_at = now
             if stopped_at is not None and now - stopped_at > JOIN_TIMEOUT:
                 return solved_at  # a worker stuck in its env: the shutdown ends it
+            if average is not None and stopped_at is None:
+                spent = cfg.budget_spent(self.frames, now - start)
+                if average.due(spent):
+                    with backend.snapshot():
+                        average.sample(self.global_nets, spent)
             fps = (self.frames - start_frames) / max(now - start, 1e-9)
             progress.update(self.frames, fps=fps, ret=recent,
                             bad=sum(watch.bad_updates.values()))
