@@ -123,6 +123,10 @@ def test_a_run_ends_with_the_mean_of_its_last_share(tmp_path, monkeypatch, backe
     assert saved["counters"]["averaged_samples"] == len(copies)
     for name, value in saved["nets"][""].items():
         torch.testing.assert_close(value, final[name])
+    # a trainer that loads the file says its weights are a mean when it saves them again
+    again = A3C(cartpole, mlp_actor_critic, config, logger=None, progress=False)
+    again.load(tmp_path / "checkpoint.pt")
+    assert again.state_dict()["counters"]["averaged_samples"] == len(copies)
 
 
 def test_without_average_last_a_run_ends_with_its_last_weights(tmp_path):

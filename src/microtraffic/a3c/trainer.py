@@ -303,6 +303,7 @@ class A3C:
         c = data["counters"]
         self.frames, self.updates = int(c["frames"]), int(c["updates"])
         self.episodes, self.elapsed = int(c["episodes"]), float(c["elapsed"])
+        self.averaged_samples = int(c.get("averaged_samples", 0))  # older files: not averaged
         self.meta = {**data.get("meta", {}), **self.meta}
 
     def _check_output_dir(self) -> None:
